@@ -1,0 +1,1 @@
+"""Entry points (Hydra) and Ray orchestration. No algorithm lives here."""

@@ -1,0 +1,49 @@
+"""What every entry point shares: typed stage configs out of Hydra, clear errors, logging."""
+from __future__ import annotations
+
+import functools
+import importlib.resources
+import logging
+import sys
+from collections.abc import Callable
+
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import MissingMandatoryValue
+
+from factory.config import ConfigError, from_dict
+
+log = logging.getLogger("poseforge")
+
+# The conf/ folder, wherever it was installed (editable: the repo's conf/; wheel: jobs/conf).
+CONF_DIR = str(importlib.resources.files("jobs.conf"))
+
+
+def stage_config(cfg: DictConfig, key: str, cls):
+    """The typed, validated config of one stage (``cfg[key]`` as dataclass ``cls``)."""
+    data = OmegaConf.to_container(cfg[key], resolve=True)
+    return from_dict(cls, data, key)
+
+
+class JobFailed(RuntimeError):
+    """A job that ran but did not fully succeed; the message is the summary, exit code 1."""
+
+
+def entry_point(fn: Callable[[DictConfig], None]) -> Callable[[DictConfig], None]:
+    """Turn config and input errors into one readable line and an exit code (2 and 1)."""
+
+    @functools.wraps(fn)
+    def wrapper(cfg: DictConfig) -> None:
+        logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s", force=True)
+        try:
+            fn(cfg)
+        except ConfigError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            sys.exit(2)
+        except MissingMandatoryValue as exc:
+            print(f"error: config key '{exc.full_key}' must be set on the command line", file=sys.stderr)
+            sys.exit(2)
+        except JobFailed as exc:
+            print(f"failed: {exc}", file=sys.stderr)
+            sys.exit(1)
+
+    return wrapper

@@ -1,0 +1,1 @@
+"""Bytes at rest: run manifests, zarr shards, BOP folders, images, meshes, fsspec URLs."""
