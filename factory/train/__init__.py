@@ -1,0 +1,1 @@
+"""Pix2Pose-style training: crops, model, losses, pose from prediction, metrics."""
