@@ -8,6 +8,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from embreex import rtcore_scene
 from embreex.mesh_construction import TriangleMesh
@@ -18,7 +19,7 @@ class Hits:
     """First hits of N rays. ``geom`` is -1 where the ray missed.
 
     geom, prim : (N,) int32 mesh index (order given to ``RayScene``) and triangle index in it.
-    u, v : (N,) float64 barycentrics of corners 1 and 2; t : (N,) float64 ray parameter.
+    u, v : (N,) float32 barycentrics of corners 1 and 2; t : (N,) float32 ray parameter (inf on a miss).
     """
 
     geom: np.ndarray
@@ -32,7 +33,7 @@ class Hits:
         return self.geom >= 0
 
     def barycentric(self) -> np.ndarray:
-        """(N, 3) weights of the three triangle corners."""
+        """(N, 3) float32 weights of the three triangle corners."""
         return np.stack([1.0 - self.u - self.v, self.u, self.v], axis=1)
 
 
@@ -53,12 +54,13 @@ class RayScene:
         """Closest hit along each ray (origins, directions: (N, 3); directions need not be unit)."""
         if len(origins) == 0 or self.n_meshes == 0:
             n = len(origins)
-            return Hits(np.full(n, -1, np.int32), np.full(n, -1, np.int32), np.zeros(n), np.zeros(n), np.full(n, np.inf))
+            return Hits(np.full(n, -1, np.int32), np.full(n, -1, np.int32), np.zeros(n, np.float32),
+                        np.zeros(n, np.float32), np.full(n, np.inf, np.float32))
         out = self._scene.run(np.ascontiguousarray(origins, np.float32), np.ascontiguousarray(directions, np.float32), output=1)
-        geom = out["geomID"].astype(np.int32)
-        t = np.where(geom >= 0, out["tfar"].astype(np.float64), np.inf)
-        return Hits(geom=geom, prim=out["primID"].astype(np.int32), u=out["u"].astype(np.float64),
-                    v=out["v"].astype(np.float64), t=t)
+        geom = out["geomID"]
+        t = out["tfar"]
+        t[geom < 0] = np.inf
+        return Hits(geom=geom, prim=out["primID"], u=out["u"], v=out["v"], t=t)
 
     def occluded(self, origins: np.ndarray, directions: np.ndarray, t_max: np.ndarray | float) -> np.ndarray:
         """(N,) bool: something lies on the ray between t = 0 and ``t_max``."""
@@ -72,19 +74,26 @@ class RayScene:
 
 def interpolate(corner_values: np.ndarray, prim: np.ndarray, bary: np.ndarray) -> np.ndarray:
     """Barycentric interpolation of per-corner values (F, 3, C) at hits (prim (N,), bary (N, 3))."""
-    return np.einsum("nk,nkc->nc", bary, corner_values[prim])
+    corners = corner_values[prim]
+    return bary[:, 0:1] * corners[:, 0] + bary[:, 1:2] * corners[:, 1] + bary[:, 2:3] * corners[:, 2]
+
+
+REMAP_ROW = 4096
 
 
 def sample_texture(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Bilinear lookup of (N, 2) UVs (v = 1 at image row 0, wrapping) -> (N, 3) float64 in [0, 1]."""
+    """Bilinear lookup of (N, 2) UVs (v = 1 at image row 0, u wrapping) -> (N, 3) float32 in [0, 1].
+
+    Uses OpenCV's remap (vectorised, wraps at the border); it takes maps of at most 32k columns,
+    so the N lookups are laid out in rows of ``REMAP_ROW``.
+    """
     h, w = texture.shape[:2]
-    x = np.mod(uv[:, 0], 1.0) * w - 0.5
-    y = (1.0 - np.mod(uv[:, 1], 1.0)) * h - 0.5
-    x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
-    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
-    x0, x1 = np.mod(x0, w), np.mod(x0 + 1, w)
-    y0, y1 = np.clip(y0, 0, h - 1), np.clip(y0 + 1, 0, h - 1)
-    tex = texture.astype(np.float64) / 255.0
-    top = tex[y0, x0] * (1 - fx) + tex[y0, x1] * fx
-    bottom = tex[y1, x0] * (1 - fx) + tex[y1, x1] * fx
-    return top * (1 - fy) + bottom * fy
+    n = len(uv)
+    rows = max(1, -(-n // REMAP_ROW))
+    map_x = np.zeros(rows * REMAP_ROW, np.float32)
+    map_y = np.zeros(rows * REMAP_ROW, np.float32)
+    map_x[:n] = np.mod(uv[:, 0], 1.0) * w - 0.5
+    map_y[:n] = (1.0 - np.mod(uv[:, 1], 1.0)) * h - 0.5
+    out = cv2.remap(np.ascontiguousarray(texture[..., :3]), map_x.reshape(rows, REMAP_ROW), map_y.reshape(rows, REMAP_ROW),
+                    cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+    return out.reshape(-1, 3)[:n].astype(np.float32) * np.float32(1.0 / 255.0)

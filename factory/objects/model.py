@@ -88,14 +88,14 @@ class ObjectModel:
         return bool(self.trimesh.is_watertight)
 
     def albedo_at(self, prim: np.ndarray, bary: np.ndarray, default: np.ndarray | None = None) -> np.ndarray:
-        """(N, 3) float64 surface colour in [0, 1] at hits (triangle ``prim``, barycentrics ``bary``):
+        """(N, 3) float32 surface colour in [0, 1] at hits (triangle ``prim``, barycentrics ``bary``):
         the texture through corner UVs, else interpolated vertex colours, else ``default`` (grey)."""
         if self.has_texture:
             return sample_texture(self.texture, interpolate(self.corner_uv, prim, bary))
         if self.vertex_colors is not None:
-            corners = self.vertex_colors[self.faces].astype(np.float64) / 255.0
-            return interpolate(corners, prim, bary)
-        color = np.full(3, 0.7) if default is None else np.asarray(default, np.float64)
+            corners = self.vertex_colors[self.faces[prim]].astype(np.float32) * np.float32(1.0 / 255.0)
+            return np.einsum("nk,nkc->nc", bary.astype(np.float32), corners)
+        color = np.full(3, 0.7, np.float32) if default is None else np.asarray(default, np.float32)
         return np.broadcast_to(color, (len(prim), 3)).copy()
 
     def with_vertices(self, vertices: np.ndarray) -> ObjectModel:
