@@ -1,0 +1,33 @@
+import numpy as np
+
+from factory.gt import EMPTY_BBOX, bbox_from_mask, ray_lengths, visib_fraction, visible_mask
+
+
+def test_bbox_has_no_plus_one_and_empty_is_minus_one():
+    mask = np.zeros((10, 12), bool)
+    mask[2:5, 3:9] = True
+    assert bbox_from_mask(mask) == (3, 2, 5, 2)
+    assert bbox_from_mask(np.zeros((4, 4), bool)) == EMPTY_BBOX
+
+
+def test_visibility_uses_distance_not_z():
+    K = np.array([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]])
+    silhouette = np.zeros((101, 101), bool)
+    silhouette[50, 50] = silhouette[50, 100] = True
+    scene = np.full((101, 101), 1.0)
+    obj = np.full((101, 101), 1.0045)  # 4.5 mm behind in z
+    vis = visible_mask(silhouette, obj, scene, K, delta=0.005)
+    assert vis[50, 50]  # on axis: distance difference 4.5 mm
+    assert not vis[50, 100]  # 26.6 deg off axis: distance difference 5.03 mm
+    assert np.isclose(ray_lengths(K, np.array([50]), np.array([100]))[0], np.sqrt(1.25))
+
+
+def test_missing_scene_depth_counts_as_visible():
+    K = np.eye(3)
+    silhouette = np.ones((2, 2), bool)
+    vis = visible_mask(silhouette, np.full((2, 2), 2.0), np.zeros((2, 2)), K, delta=0.005)
+    assert vis.all()
+
+
+def test_visib_fraction_of_nothing_is_zero():
+    assert visib_fraction(0, 0) == 0.0 and visib_fraction(5, 10) == 0.5
