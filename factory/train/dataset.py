@@ -1,0 +1,375 @@
+"""Training samples over any store of frames: the ``FrameSource`` protocol, crops, splits.
+
+The FrameSource protocol (what a zarr run reader or a BOP reader provides)
+--------------------------------------------------------------------------
+An object with
+
+``objects`` : ``Mapping[int, ObjectEntry]``
+    obj_id -> the object's canonical model data (see ``ObjectEntry``). Every ``obj_id`` of a
+    target instance in the source must be a key; instances of other ids are skipped.
+``__len__() -> int``
+    Number of frames (views), indexed 0..len-1 in a fixed order.
+``frame(index: int) -> factory.frame.Frame``
+    The full frame. Must hold ``rgb``, ``xyz`` (canonical coordinates in metres of the surface
+    seen), ``visib_bits`` (and ``amodal_bits`` where ``bbox_obj`` is used), ``K`` and
+    ``instances``. ``depth``, ``instance``, ``normals`` are not read by training.
+``instances(index: int) -> Sequence[factory.frame.InstanceGT]``
+    The ground-truth table of a frame, without pixels; must be cheap (no image decode): the
+    crop index is built from it over all frames before training.
+``scene_key(index: int) -> Hashable``
+    Which scene the view belongs to (e.g. ``(shard_id, scene_index)`` or a BOP scene id);
+    views of one scene never land in two splits. Must be cheap; its ``repr`` must be stable
+    across processes (ints, strings, tuples of them).
+
+Multi-process safety: the source is pickled into (or forked with) DataLoader workers. It
+must be picklable and must not carry open handles (zarr groups, files) across processes:
+open them lazily on first use per process, e.g. with ``PerProcess`` below. Frames must be
+deterministic: ``frame(i)`` returns the same arrays in every process and every call.
+"""
+import zlib
+from collections import OrderedDict
+from collections.abc import Callable, Hashable, Mapping, Sequence
+from dataclasses import dataclass, field
+import os
+from typing import Any, Optional, Protocol, runtime_checkable
+
+import numpy as np
+import torch
+from scipy.spatial.transform import Rotation
+
+from factory.config import require
+from factory.frame import Frame, InstanceGT
+from factory.rng import derive_rng
+from factory.train.augment import AugmentConfig, augment_crop
+from factory.train.crops import Crop, CropConfig, extract_crop, qualifies
+
+
+@dataclass(frozen=True, eq=False)
+class ObjectEntry:
+    """What training and evaluation need of one object (its canonical, undeformed model).
+
+    bbox_min, bbox_size : (3,) float64 metres, model-frame bbox (BOP models_info min_* / size_*).
+    diameter : metres.  points : (P, 3) float64 metres, model surface points for ADD(-S).
+    symmetries_discrete : (K, 4, 4) float64, metres; ``T`` with ``model(T p) == model(p)``
+        (BOP models_info ``symmetries_discrete``, identity not required).
+    symmetries_continuous : tuple of {"axis": (3,), "offset": (3,) metres} (BOP style).
+    """
+
+    obj_id: int
+    bbox_min: np.ndarray
+    bbox_size: np.ndarray
+    diameter: float
+    points: np.ndarray
+    symmetries_discrete: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
+    symmetries_continuous: tuple = ()
+    name: str = ""
+
+    @property
+    def is_symmetric(self) -> bool:
+        return len(self.symmetries_discrete) > 0 or len(self.symmetries_continuous) > 0
+
+    @classmethod
+    def from_model(cls, model, max_points: int = 2000) -> "ObjectEntry":
+        """From a ``factory.objects.model.ObjectModel`` (points: an even subsample of vertices)."""
+        step = max(1, len(model.vertices) // max_points)
+        return cls(obj_id=int(model.obj_id), bbox_min=np.array(model.info.min, np.float64),
+                   bbox_size=np.array(model.info.size, np.float64), diameter=float(model.info.diameter),
+                   points=np.array(model.vertices[::step], np.float64),
+                   symmetries_discrete=np.array(model.symmetries_discrete, np.float64).reshape(-1, 4, 4),
+                   symmetries_continuous=tuple(model.symmetries_continuous), name=model.name)
+
+
+@runtime_checkable
+class FrameSource(Protocol):
+    """See the module docstring for the full contract."""
+
+    objects: Mapping[int, ObjectEntry]
+
+    def __len__(self) -> int: ...
+
+    def frame(self, index: int) -> Frame: ...
+
+    def instances(self, index: int) -> Sequence[InstanceGT]: ...
+
+    def scene_key(self, index: int) -> Hashable: ...
+
+
+class PerProcess:
+    """A value built on first use in each process (an open zarr group, a file handle).
+
+    Pickling drops the value, so DataLoader workers (forked or spawned) open their own:
+    ``self._store = PerProcess(lambda: open_group(path))`` then ``self._store.get()``.
+    The builder itself must be picklable for spawned workers (a module-level function or a
+    ``functools.partial``, not a lambda).
+    """
+
+    def __init__(self, build: Callable[[], Any]):
+        self._build = build
+        self._value = None
+        self._pid = None
+
+    def get(self):
+        if self._value is None or self._pid != os.getpid():
+            self._value = self._build()
+            self._pid = os.getpid()
+        return self._value
+
+    def __getstate__(self):
+        return {"_build": self._build, "_value": None, "_pid": None}
+
+
+def symmetry_transforms(entry: ObjectEntry, n_continuous: int = 8) -> np.ndarray:
+    """(S, 4, 4) float64 model symmetries: identity, the discrete ones, ``n_continuous`` samples
+    of each continuous one (rotations about its axis through its offset), and their products."""
+    base = [np.eye(4)] + [np.asarray(T, np.float64) for T in entry.symmetries_discrete]
+    for sym in entry.symmetries_continuous:
+        axis = np.asarray(sym["axis"], np.float64)
+        axis = axis / np.linalg.norm(axis)
+        offset = np.asarray(sym.get("offset", (0.0, 0.0, 0.0)), np.float64)
+        samples = []
+        for k in range(n_continuous):
+            T = np.eye(4)
+            T[:3, :3] = Rotation.from_rotvec(axis * 2 * np.pi * k / n_continuous).as_matrix()
+            T[:3, 3] = offset - T[:3, :3] @ offset
+            samples.append(T)
+        base = [S @ C for S in base for C in samples]
+    unique = []
+    for T in base:
+        if not any(np.allclose(T, U, atol=1e-9) for U in unique):
+            unique.append(T)
+    return np.stack(unique)
+
+
+def normalised_symmetries(entry: ObjectEntry, n_continuous: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """The alternative targets in normalised coordinates: ``x' = A x + b`` per symmetry.
+
+    For a symmetry S (pose T and T S look the same), the point seen at a pixel under T S is
+    ``S^-1 p``; in [0, 1] coordinates (``p = min + size * x``) that is ``A x + b``.
+    Returns A (S, 3, 3) float32 and b (S, 3) float32; row 0 is the identity.
+    """
+    lo, size = entry.bbox_min, np.maximum(entry.bbox_size, 1e-9)
+    A, b = [], []
+    for S in symmetry_transforms(entry, n_continuous):
+        inv = np.linalg.inv(S)
+        R, t = inv[:3, :3], inv[:3, 3]
+        A.append((R * size[None, :]) / size[:, None])
+        b.append((R @ lo + t - lo) / size)
+    return np.asarray(A, np.float32), np.asarray(b, np.float32)
+
+
+@dataclass(frozen=True)
+class CropRef:
+    """Where one sample comes from: frame ``index`` of the source, instance ``instance_id``."""
+
+    index: int
+    instance_id: int
+    obj_id: int
+    variant_id: int
+    scene: str
+
+
+def index_crops(source: FrameSource, config: CropConfig) -> list[CropRef]:
+    """Every instance of every frame that qualifies (see ``crops.qualifies``), in frame order."""
+    refs = []
+    for index in range(len(source)):
+        scene = repr(source.scene_key(index))
+        for inst in source.instances(index):
+            if inst.obj_id in source.objects and qualifies(inst, config):
+                refs.append(CropRef(index, int(inst.instance_id), int(inst.obj_id), int(inst.variant_id), scene))
+    return refs
+
+
+@dataclass
+class SplitConfig:
+    """Train/val/test by scene; optionally hold out deformation variants for test.
+
+    by_variant : test only on (obj_id, variant_id) pairs never seen in train or val;
+        ``heldout_variants`` of each object's deformed variants (id >= 0) are held out.
+    """
+
+    val_fraction: float = 0.1
+    test_fraction: float = 0.1
+    by_variant: bool = False
+    heldout_variants: float = 0.2
+
+    def __post_init__(self):
+        require(0.0 <= self.val_fraction < 1.0, "val_fraction", f"{self.val_fraction} is outside [0, 1)")
+        require(0.0 < self.test_fraction < 1.0, "test_fraction", f"{self.test_fraction} is outside (0, 1)")
+        require(self.val_fraction + self.test_fraction < 1.0, "test_fraction",
+                f"val {self.val_fraction} + test {self.test_fraction} leaves no training scenes")
+        require(0.0 < self.heldout_variants < 1.0, "heldout_variants", f"{self.heldout_variants} is outside (0, 1)")
+
+
+def _stable_order(keys) -> list:
+    return sorted(keys, key=lambda k: (zlib.crc32(str(k).encode()), str(k)))
+
+
+def split_scenes(scenes: Sequence[str], config: SplitConfig, *, seed: int) -> dict[str, set]:
+    """Scene keys -> {"train", "val", "test"} sets; at least one test scene, and one val scene
+    when ``val_fraction`` > 0 and there are 3 or more scenes."""
+    unique = _stable_order(set(scenes))
+    if len(unique) < 2:
+        raise ValueError(f"a split by scene needs at least 2 scenes, the source has {len(unique)}")
+    order = [unique[i] for i in derive_rng(seed, "split-scenes").permutation(len(unique))]
+    n = len(order)
+    n_test = max(1, int(round(config.test_fraction * n)))
+    n_val = max(1 if n >= 3 else 0, int(round(config.val_fraction * n))) if config.val_fraction > 0 else 0
+    n_val = min(n_val, n - n_test - 1)
+    return {"test": set(order[:n_test]), "val": set(order[n_test:n_test + n_val]), "train": set(order[n_test + n_val:])}
+
+
+def heldout_variants(refs: Sequence[CropRef], fraction: float, *, seed: int) -> set[tuple[int, int]]:
+    """(obj_id, variant_id) pairs kept out of training: per object, ``fraction`` of its deformed
+    variants (at least one where it has two or more)."""
+    by_obj: dict[int, set] = {}
+    for r in refs:
+        if r.variant_id >= 0:
+            by_obj.setdefault(r.obj_id, set()).add(r.variant_id)
+    held = set()
+    for obj_id, variants in sorted(by_obj.items()):
+        if len(variants) < 2:
+            continue
+        ordered = sorted(variants)
+        k = max(1, int(round(fraction * len(ordered))))
+        pick = derive_rng(seed, "split-variants", obj_id).permutation(len(ordered))[:k]
+        held |= {(obj_id, ordered[i]) for i in pick}
+    return held
+
+
+def split_crops(refs: Sequence[CropRef], config: SplitConfig, *, seed: int) -> dict[str, list[CropRef]]:
+    """{"train", "val", "test"} lists of crops; a scene's views go to exactly one split.
+
+    With ``by_variant`` the held-out variants are removed from train and val, and test keeps
+    only them (from the test scenes).
+    """
+    scenes = split_scenes([r.scene for r in refs], config, seed=seed)
+    out = {name: [r for r in refs if r.scene in keys] for name, keys in scenes.items()}
+    if config.by_variant:
+        held = heldout_variants(refs, config.heldout_variants, seed=seed)
+        if not held:
+            raise ValueError("split.by_variant: no object has two or more deformation variants to hold out")
+        out["train"] = [r for r in out["train"] if (r.obj_id, r.variant_id) not in held]
+        out["val"] = [r for r in out["val"] if (r.obj_id, r.variant_id) not in held]
+        out["test"] = [r for r in out["test"] if (r.obj_id, r.variant_id) in held]
+        if not out["test"]:
+            raise ValueError("split.by_variant: the test scenes hold no view of a held-out variant; "
+                             "use more scenes or a larger split.test_fraction")
+    return out
+
+
+class EpochSampler(torch.utils.data.Sampler):
+    """Yields ``(epoch, i)`` keys: a permutation of 0..n-1 drawn from (seed, epoch) only, so a
+    resumed run sees the same order, and the dataset derives each sample's augmentation from
+    the key, whatever the worker that loads it."""
+
+    def __init__(self, n: int, *, seed: int, epoch: int = 0, shuffle: bool = True):
+        self.n, self.seed, self.epoch, self.shuffle = n, seed, epoch, shuffle
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __iter__(self):
+        order = derive_rng(self.seed, "shuffle", self.epoch).permutation(self.n) if self.shuffle else np.arange(self.n)
+        return iter([(self.epoch, int(i)) for i in order])
+
+
+def crop_tensors(crop: Crop) -> dict[str, torch.Tensor]:
+    """Channel-first tensors of a crop: rgb (3, N, N) float32 in [0, 1], xyz (3, N, N) float32,
+    mask (1, N, N) float32, crop_to_image (2, 3), K (3, 3), T_m2c (4, 4) float64."""
+    return {
+        "rgb": torch.from_numpy(np.ascontiguousarray(crop.rgb.transpose(2, 0, 1))).float().div_(255.0),
+        "xyz": torch.from_numpy(np.ascontiguousarray(crop.xyz.transpose(2, 0, 1))).float(),
+        "mask": torch.from_numpy(crop.mask[None].astype(np.float32)),
+        "crop_to_image": torch.from_numpy(np.asarray(crop.crop_to_image, np.float64)),
+        "K": torch.from_numpy(np.asarray(crop.K, np.float64)),
+        "T_m2c": torch.from_numpy(np.asarray(crop.T_m2c, np.float64)),
+        "obj_id": torch.tensor(crop.obj_id),
+        "variant_id": torch.tensor(crop.variant_id),
+    }
+
+
+class CropDataset(torch.utils.data.Dataset):
+    """Crops of ``refs`` from ``source``, optionally augmented, as dicts of tensors.
+
+    Keys: rgb, xyz, mask, crop_to_image, K, T_m2c, obj_id, variant_id (see ``crop_tensors``),
+    sym_A (S, 3, 3) / sym_b (S, 3) float32 (the object's symmetries in normalised coordinates,
+    padded with the identity to the largest S of the objects table), item (int).
+
+    ``dataset[i]`` is the plain crop; ``dataset[(epoch, i)]`` (from ``EpochSampler``) is crop i
+    augmented with a generator derived from (seed, epoch, i). ``cache=True`` keeps the plain
+    crops in memory once extracted (``precompute()`` fills it in this process, before workers
+    fork, so they share it); otherwise each sample reads its frame (the last frame read is
+    kept per process).
+    """
+
+    def __init__(self, source: FrameSource, refs: Sequence[CropRef], crop: CropConfig,
+                 augment: Optional[AugmentConfig] = None, *, seed: int, n_continuous: int = 8,
+                 max_symmetries: int = 64, cache: bool = False):
+        self.source, self.refs, self.crop_config, self.augment = source, list(refs), crop, augment
+        self.seed, self.cache = seed, cache
+        syms = {}
+        for obj_id, entry in source.objects.items():
+            A, b = normalised_symmetries(entry, n_continuous)
+            if len(A) > max_symmetries:
+                raise ValueError(f"object {obj_id}: {len(A)} symmetry samples exceed max_symmetries={max_symmetries}")
+            syms[obj_id] = (A, b)
+        self.n_sym = max((len(A) for A, _ in syms.values()), default=1)
+        self._sym = {k: (np.concatenate([A, np.repeat(A[:1], self.n_sym - len(A), 0)]),
+                         np.concatenate([b, np.repeat(b[:1], self.n_sym - len(b), 0)])) for k, (A, b) in syms.items()}
+        self._crops: dict[int, Crop] = {}
+        self._frames: OrderedDict = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self.refs)
+
+    def _frame(self, index: int) -> Frame:
+        if index not in self._frames:
+            self._frames[index] = self.source.frame(index)
+            while len(self._frames) > 1:
+                self._frames.popitem(last=False)
+        return self._frames[index]
+
+    def plain_crop(self, i: int) -> Crop:
+        """Crop i without augmentation."""
+        if i in self._crops:
+            return self._crops[i]
+        ref = self.refs[i]
+        frame = self._frame(ref.index)
+        inst = next((g for g in frame.instances if g.instance_id == ref.instance_id), None)
+        if inst is None:
+            raise KeyError(f"frame {ref.index} has no instance {ref.instance_id} (instances() and frame() disagree)")
+        entry = self.source.objects[ref.obj_id]
+        crop = extract_crop(frame, inst, entry.bbox_min, entry.bbox_size, self.crop_config)
+        if self.cache:
+            self._crops[i] = crop
+        return crop
+
+    def precompute(self, progress: Optional[Callable[[int, int], None]] = None) -> None:
+        """Extract every crop now (in frame order, so each frame is read once)."""
+        order = sorted(range(len(self.refs)), key=lambda i: self.refs[i].index)
+        for k, i in enumerate(order):
+            self.plain_crop(i)
+            if progress is not None:
+                progress(k + 1, len(order))
+        self._frames.clear()
+
+    def sample(self, key) -> tuple[Crop, Optional[Any]]:
+        """(crop, augmentation record or None) for an int or an (epoch, i) key."""
+        if isinstance(key, tuple):
+            epoch, i = key
+        else:
+            epoch, i = None, key
+        crop = self.plain_crop(int(i))
+        if epoch is None or self.augment is None:
+            return crop, None
+        return augment_crop(crop, self.augment, rng=derive_rng(self.seed, "augment", int(epoch), int(i)))
+
+    def __getitem__(self, key) -> dict[str, torch.Tensor]:
+        crop, _ = self.sample(key)
+        i = key[1] if isinstance(key, tuple) else key
+        out = crop_tensors(crop)
+        A, b = self._sym[crop.obj_id]
+        out["sym_A"] = torch.from_numpy(A)
+        out["sym_b"] = torch.from_numpy(b)
+        out["item"] = torch.tensor(int(i))
+        return out

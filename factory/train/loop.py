@@ -1,0 +1,176 @@
+"""The training and evaluation passes (pure torch; checkpoints and files are the job's).
+
+``train_epoch`` runs one epoch and returns mean losses; ``evaluate_losses`` the same without
+gradients; ``evaluate_poses`` predicts every crop of a dataset, estimates poses with
+``pose.pose_from_prediction`` and returns per-crop records for ``metrics.summarize`` plus a
+few samples for qualitative panels.
+"""
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+import torch
+
+from factory.config import require
+from factory.train.augment import AugmentConfig
+from factory.train.crops import CropConfig
+from factory.train.dataset import ObjectEntry, SplitConfig
+from factory.train.losses import LossConfig, pix2pose_loss
+from factory.train.metrics import coordinate_error_255, pose_record
+from factory.train.model import ModelConfig
+from factory.train.pose import PnPConfig, pose_from_prediction
+
+
+@dataclass
+class OptimConfig:
+    """epochs : total epochs (a resumed run continues up to this).  lr : Adam learning rate,
+    multiplied by ``lr_gamma`` after every epoch (a schedule that does not depend on
+    ``epochs``, so extending a finished run continues the same curve).
+    max_train_crops : cap on the training crops (a fixed, seeded subset), 0 = all."""
+
+    epochs: int = 20
+    batch_size: int = 32
+    lr: float = 2e-3
+    lr_gamma: float = 0.9
+    weight_decay: float = 0.0
+    grad_clip: float = 5.0
+    max_train_crops: int = 4000
+    num_workers: int = 0
+
+    def __post_init__(self):
+        require(self.epochs >= 1, "epochs", f"{self.epochs} must be >= 1")
+        require(self.batch_size >= 1, "batch_size", f"{self.batch_size} must be >= 1")
+        require(self.lr > 0, "lr", f"{self.lr} must be > 0")
+        require(0 < self.lr_gamma <= 1, "lr_gamma", f"{self.lr_gamma} is outside (0, 1]")
+        require(self.weight_decay >= 0, "weight_decay", f"{self.weight_decay} must be >= 0")
+        require(self.grad_clip >= 0, "grad_clip", f"{self.grad_clip} must be >= 0 (0 = off)")
+        require(self.max_train_crops >= 0, "max_train_crops", f"{self.max_train_crops} must be >= 0")
+        require(self.num_workers >= 0, "num_workers", f"{self.num_workers} must be >= 0")
+
+
+@dataclass
+class EvalConfig:
+    """max_crops : evaluate on at most this many test crops (a fixed, seeded subset), 0 = all.
+    n_panels : qualitative panels (input | predicted xyz | target xyz | error) to draw."""
+
+    max_crops: int = 0
+    n_panels: int = 6
+    batch_size: int = 64
+
+    def __post_init__(self):
+        require(self.max_crops >= 0, "max_crops", f"{self.max_crops} must be >= 0")
+        require(self.n_panels >= 0, "n_panels", f"{self.n_panels} must be >= 0")
+        require(self.batch_size >= 1, "batch_size", f"{self.batch_size} must be >= 1")
+
+
+@dataclass
+class TrainConfig:
+    """Everything the training stage takes (``conf/train.yaml``'s ``train:`` key).
+
+    cache : keep the plain crops in memory (extracted once, before training).
+    """
+
+    seed: int = 0
+    cache: bool = True
+    crop: CropConfig = field(default_factory=CropConfig)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    split: SplitConfig = field(default_factory=SplitConfig)
+    pnp: PnPConfig = field(default_factory=PnPConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+    def __post_init__(self):
+        require(self.seed >= 0, "seed", f"{self.seed} must be >= 0")
+        factor = 2 ** self.model.depth
+        require(self.crop.size % factor == 0, "crop.size",
+                f"{self.crop.size} px is not divisible by 2**model.depth = {factor}")
+
+
+def _to(batch: Mapping[str, torch.Tensor], device: torch.device, keys=("rgb", "xyz", "mask", "sym_A", "sym_b")):
+    return {k: batch[k].to(device, non_blocking=True) for k in keys}
+
+
+def train_epoch(model: torch.nn.Module, loader, optimizer: torch.optim.Optimizer, loss_config: LossConfig,
+                device: torch.device, *, grad_clip: float = 0.0,
+                on_step: Optional[Callable[[int, float], None]] = None) -> dict[str, float]:
+    """One pass over ``loader``; returns sample-weighted mean "loss", "xyz", "mask", "error"."""
+    model.train()
+    sums = {"loss": 0.0, "xyz": 0.0, "mask": 0.0, "error": 0.0}
+    count = 0
+    for step, batch in enumerate(loader):
+        b = _to(batch, device)
+        out = model(b["rgb"])
+        loss, parts = pix2pose_loss(out, b, loss_config)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+        optimizer.step()
+        n = b["rgb"].shape[0]
+        count += n
+        sums["loss"] += float(loss.detach()) * n
+        for k in ("xyz", "mask", "error"):
+            sums[k] += float(parts[k]) * n
+        if on_step is not None:
+            on_step(step, float(loss.detach()))
+    return {k: v / max(count, 1) for k, v in sums.items()}
+
+
+@torch.no_grad()
+def evaluate_losses(model: torch.nn.Module, loader, loss_config: LossConfig, device: torch.device) -> dict[str, float]:
+    """Mean losses over ``loader`` in eval mode (no augmentation is the loader's business)."""
+    model.eval()
+    sums = {"loss": 0.0, "xyz": 0.0, "mask": 0.0, "error": 0.0}
+    count = 0
+    for batch in loader:
+        b = _to(batch, device)
+        loss, parts = pix2pose_loss(model(b["rgb"]), b, loss_config)
+        n = b["rgb"].shape[0]
+        count += n
+        sums["loss"] += float(loss) * n
+        for k in ("xyz", "mask", "error"):
+            sums[k] += float(parts[k]) * n
+    return {k: v / max(count, 1) for k, v in sums.items()}
+
+
+@torch.no_grad()
+def evaluate_poses(model: torch.nn.Module, loader, objects: Mapping[int, ObjectEntry], pnp: PnPConfig,
+                   device: torch.device, *, seed: int = 0, n_samples: int = 0) -> tuple[list[dict], list[dict]]:
+    """Per-crop records (obj_id, variant_id, item, pose errors, coord_err (3,) in 0-255) and up to
+    ``n_samples`` evenly spread samples (numpy rgb, pred/gt xyz, masks, record) for panels.
+
+    The RANSAC of crop ``item`` is seeded with (seed, item), so results do not depend on
+    batching.
+    """
+    model.eval()
+    records, samples = [], []
+    total = len(loader.dataset) if hasattr(loader, "dataset") else 0
+    pick = set(np.linspace(0, max(total - 1, 0), n_samples).round().astype(int).tolist()) if n_samples else set()
+    for batch in loader:
+        out = model(batch["rgb"].to(device))
+        xyz = out["xyz"].permute(0, 2, 3, 1).cpu().numpy()
+        mask = torch.sigmoid(out["mask_logit"])[:, 0].cpu().numpy()
+        err = out["error"][:, 0].cpu().numpy()
+        for k in range(xyz.shape[0]):
+            item = int(batch["item"][k])
+            obj_id = int(batch["obj_id"][k])
+            entry = objects[obj_id]
+            est = pose_from_prediction(xyz[k], mask[k], batch["crop_to_image"][k].numpy(), batch["K"][k].numpy(),
+                                       entry.bbox_min, entry.bbox_size, error=err[k], config=pnp,
+                                       seed=seed * 1_000_003 + item)
+            gt_xyz = batch["xyz"][k].permute(1, 2, 0).numpy()
+            gt_mask = batch["mask"][k, 0].numpy() > 0.5
+            rec = pose_record(est.T_m2c, batch["T_m2c"][k].numpy(), entry)
+            rec.update(obj_id=obj_id, variant_id=int(batch["variant_id"][k]), item=item, reason=est.reason,
+                       n_inliers=est.n_inliers,
+                       coord_err=coordinate_error_255(xyz[k], gt_xyz, gt_mask, batch["sym_A"][k].numpy(),
+                                                      batch["sym_b"][k].numpy()).tolist())
+            records.append(rec)
+            if item in pick:
+                samples.append({"rgb": (batch["rgb"][k].permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8),
+                                "pred_xyz": xyz[k], "pred_mask": mask[k] >= pnp.mask_threshold,
+                                "gt_xyz": gt_xyz, "gt_mask": gt_mask, "record": rec})
+    return records, samples

@@ -1,0 +1,74 @@
+"""A small Pix2Pose-style encoder-decoder: crop -> normalised xyz, foreground mask, error map.
+
+Pix2Pose (Park et al., thesis §3.3) regresses per pixel the object coordinate (coloured as
+RGB, Eq. 4.2) and an estimate of its own error, used as a confidence. This is a compact
+U-Net of the same shape (strided-conv encoder, upsampling decoder with skip connections)
+sized for CPU training at 64 px; ``base_channels`` and ``depth`` scale it for a GPU.
+"""
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+import torch.nn.functional as F
+
+from factory.config import require
+
+
+@dataclass
+class ModelConfig:
+    """base_channels : width of the first level (doubled per level, capped at 8x).
+    depth : number of stride-2 levels (the crop side must be divisible by 2**depth)."""
+
+    base_channels: int = 16
+    depth: int = 3
+
+    def __post_init__(self):
+        require(4 <= self.base_channels <= 256, "base_channels", f"{self.base_channels} is outside 4..256")
+        require(1 <= self.depth <= 6, "depth", f"{self.depth} is outside 1..6")
+
+
+def _block(c_in: int, c_out: int, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(c_in, c_out, 3, stride=stride, padding=1, bias=False), nn.BatchNorm2d(c_out), nn.ReLU(inplace=True),
+        nn.Conv2d(c_out, c_out, 3, padding=1, bias=False), nn.BatchNorm2d(c_out), nn.ReLU(inplace=True),
+    )
+
+
+class Pix2PoseNet(nn.Module):
+    """Input rgb (B, 3, N, N) float32 in [0, 1]. Output dict:
+
+    xyz (B, 3, N, N) in [0, 1] (sigmoid): normalised canonical coordinates;
+    mask_logit (B, 1, N, N): visible-foreground logit;
+    error (B, 1, N, N) in [0, 1] (sigmoid): predicted per-pixel |xyz error| (channel mean).
+    """
+
+    MEAN, STD = 0.45, 0.25
+
+    def __init__(self, config: ModelConfig = ModelConfig()):
+        super().__init__()
+        c = config.base_channels
+        widths = [min(c * 2 ** i, 8 * c) for i in range(config.depth + 1)]
+        self.factor = 2 ** config.depth
+        self.stem = _block(3, widths[0])
+        self.down = nn.ModuleList(_block(widths[i], widths[i + 1], stride=2) for i in range(config.depth))
+        self.up = nn.ModuleList(_block(widths[i + 1] + widths[i], widths[i]) for i in reversed(range(config.depth)))
+        self.head = nn.Conv2d(widths[0], 5, 1)
+
+    def forward(self, rgb: torch.Tensor) -> dict[str, torch.Tensor]:
+        if rgb.shape[-1] % self.factor or rgb.shape[-2] % self.factor:
+            raise ValueError(f"crop side {tuple(rgb.shape[-2:])} is not divisible by {self.factor}")
+        x = self.stem((rgb - self.MEAN) / self.STD)
+        skips = [x]
+        for down in self.down:
+            x = down(x)
+            skips.append(x)
+        skips.pop()
+        for up in self.up:
+            x = F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=False)
+            x = up(torch.cat([x, skips.pop()], dim=1))
+        out = self.head(x)
+        return {"xyz": torch.sigmoid(out[:, :3]), "mask_logit": out[:, 3:4], "error": torch.sigmoid(out[:, 4:5])}
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())

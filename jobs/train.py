@@ -1,0 +1,258 @@
+"""``forge-train``: train the Pix2Pose-style estimator on a run or a BOP folder, then evaluate it.
+
+    forge-train data=RUN_DIR_OR_BOP_DIR out_dir=DIR               # CPU default (64 px)
+    forge-train train=gpu data=... out_dir=DIR device=cuda        # the bigger config
+    forge-train data=synthetic:scenes-8_views-4 out_dir=DIR      # smoke run (source checkout)
+
+Every epoch writes ``out_dir/checkpoints/last.pt`` (model, optimizer, scheduler, epoch, loss
+history, torch RNG state); a rerun with the same out_dir resumes from it and continues the
+same curve (refused with the differing keys when the config changed). At the end the
+held-out test split is evaluated: ``metrics.json`` (top-level ``median_te_mm``,
+``median_re_deg``, per-object figures), ``records.json`` (per crop), box plots
+``te_box.png``, ``re_box.png``, ``coord_err_box.png`` and ``panels.png``.
+"""
+import dataclasses
+import json
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import hydra
+import numpy as np
+import torch
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING, DictConfig
+
+from factory.config import ConfigError, require_choice
+from factory.rng import derive_rng
+from factory.train.dataset import CropDataset, EpochSampler, FrameSource, index_crops, split_crops
+from factory.train.loop import TrainConfig, evaluate_losses, evaluate_poses, train_epoch
+from factory.train.metrics import summarize
+from factory.train.model import Pix2PoseNet, count_parameters
+from factory.train.plots import box_plot, qualitative_panel, stack_rows
+from jobs.common import CONF_DIR, JobFailed, entry_point, stage_config
+from jobs.train_data import open_frame_source
+from storage.images import write_png
+
+log = logging.getLogger("poseforge.train")
+
+# The thesis' Pix2Pose results on synthetic deformed objects (§5.2.2, §5.2.3): the numbers to beat.
+THESIS_REFERENCE = {"median_te_mm": 100.0, "median_re_deg": 125.0, "coord_err_255": [80.0, 90.0]}
+
+# Keys that may change between a run and its resumption without changing the training curve.
+RESUMABLE_KEYS = ("optim.epochs", "optim.num_workers", "eval", "pnp")
+
+
+@dataclass
+class TrainJob:
+    data: str = MISSING
+    out_dir: str = MISSING
+    device: str = "auto"
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+
+ConfigStore.instance().store(name="train_schema", node=TrainJob)
+
+
+def resolve_device(name: str) -> torch.device:
+    require_choice(name, "device", ("auto", "cpu", "cuda"))
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("device", "cuda was asked for but torch sees no CUDA device")
+    return torch.device("cuda" if name == "auto" and torch.cuda.is_available() else ("cpu" if name == "auto" else name))
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}.{k}" if prefix else k
+        out.update(_flatten(v, key) if isinstance(v, dict) else {key: v})
+    return out
+
+
+def curve_fingerprint(data: str, config: TrainConfig) -> dict:
+    """The flat config that determines the training curve (what a resumption must match)."""
+    flat = _flatten(dataclasses.asdict(config))
+    flat = {k: v for k, v in flat.items() if not any(k == r or k.startswith(r + ".") for r in RESUMABLE_KEYS)}
+    return {"data": data, **flat}
+
+
+def _write_json(path: Path, payload) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(payload, indent=2, default=float))
+    os.replace(tmp, path)
+
+
+def _save_checkpoint(path: Path, state: dict) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def _subset(refs: list, cap: int, seed: int, stage: str) -> list:
+    if cap <= 0 or len(refs) <= cap:
+        return refs
+    keep = np.sort(derive_rng(seed, stage).permutation(len(refs))[:cap])
+    return [refs[i] for i in keep]
+
+
+def _worker_init(_):
+    torch.set_num_threads(1)
+
+
+def _loader(dataset, batch_size: int, num_workers: int, sampler=None, drop_last: bool = False, seed: int = 0):
+    return torch.utils.data.DataLoader(dataset, batch_size=batch_size, sampler=sampler, shuffle=False,
+                                       num_workers=num_workers, drop_last=drop_last,
+                                       worker_init_fn=_worker_init if num_workers else None,
+                                       generator=torch.Generator().manual_seed(seed),
+                                       persistent_workers=False)
+
+
+def _object_names(source: FrameSource) -> dict:
+    return {k: (e.name or str(k)) for k, e in source.objects.items()}
+
+
+def write_figures(out_dir: Path, records: list[dict], samples: list[dict], names: dict) -> list[str]:
+    """Box plots (te, re, per-channel coordinate error per object) and qualitative panels."""
+    ids = sorted({r["obj_id"] for r in records})
+    label = lambda i: str(names.get(i, i))  # noqa: E731
+    te = {label(i): [r["te_mm"] for r in records if r["obj_id"] == i and r["found"]] for i in ids}
+    re = {label(i): [r["re_deg"] for r in records if r["obj_id"] == i and r["found"]] for i in ids}
+    coord = {}
+    for i in ids:
+        values = np.array([r["coord_err"] for r in records if r["obj_id"] == i], np.float64).reshape(-1, 3)
+        for k, ch in enumerate("RGB"):
+            coord[f"{label(i)} {ch}"] = values[:, k].tolist()
+    written = []
+    figures = {
+        "te_box.png": box_plot(te, title="Translation error per object", ylabel="te [mm]"),
+        "re_box.png": box_plot(re, title="Rotation error per object (symmetry-aware)", ylabel="re [deg]",
+                               y_range=(0.0, 180.0)),
+        "coord_err_box.png": box_plot(coord, title="Coordinate (UV) error per channel, Eq. 5.5",
+                                      ylabel="|pred - gt| [0-255]", width=max(900, 70 * len(coord) + 90),
+                                      y_range=(0.0, 255.0)),
+    }
+    if samples:
+        rows = []
+        for s in samples:
+            r = s["record"]
+            caption = (f"{label(r['obj_id'])} te {r['te_mm']:.0f}mm re {r['re_deg']:.0f}deg" if r["found"]
+                       else f"{label(r['obj_id'])}: no pose")
+            rows.append(qualitative_panel(s["rgb"], s["pred_xyz"], s["pred_mask"], s["gt_xyz"], s["gt_mask"],
+                                          caption=caption, scale=max(1, 128 // s["rgb"].shape[0])))
+        figures["panels.png"] = stack_rows(rows)
+    for name, image in figures.items():
+        write_png(out_dir / name, image)
+        written.append(name)
+    return written
+
+
+def run_training(data: str, source: FrameSource, config: TrainConfig, out_dir: str, device: torch.device) -> dict:
+    """Train (or resume) and evaluate; returns the metrics written to ``out_dir/metrics.json``."""
+    out = Path(out_dir)
+    ckpt_dir = out / "checkpoints"
+    ckpt_dir.mkdir(parents=True, exist_ok=True)
+    o = config.optim
+    refs = index_crops(source, config.crop)
+    if not refs:
+        raise JobFailed(f"{data}: no instance qualifies for a crop (check crop.min_visib_fract / min_px_visib)")
+    try:
+        splits = split_crops(refs, config.split, seed=config.seed)
+    except ValueError as exc:
+        raise JobFailed(f"{data}: {exc}") from None
+    splits["train"] = _subset(splits["train"], o.max_train_crops, config.seed, "train-subset")
+    splits["test"] = _subset(splits["test"], config.eval.max_crops, config.seed, "test-subset")
+    if not splits["train"] or not splits["test"]:
+        raise JobFailed(f"{data}: empty split (train {len(splits['train'])}, test {len(splits['test'])} crops)")
+    log.info("crops: %d train, %d val, %d test (scenes split %d/%d/%d)", len(splits["train"]), len(splits["val"]),
+             len(splits["test"]), *(len({r.scene for r in splits[k]}) for k in ("train", "val", "test")))
+    datasets = {name: CropDataset(source, refs_, config.crop, config.augment if name == "train" else None,
+                                  seed=config.seed, cache=config.cache) for name, refs_ in splits.items()}
+    if config.cache:
+        start = time.perf_counter()
+        for name, ds in datasets.items():
+            ds.precompute()
+        log.info("extracted %d crops in %.1f s", sum(len(d) for d in datasets.values()), time.perf_counter() - start)
+
+    torch.manual_seed(config.seed)
+    model = Pix2PoseNet(config.model).to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=o.lr, weight_decay=o.weight_decay)
+    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=o.lr_gamma)
+    fingerprint = curve_fingerprint(data, config)
+    history, start_epoch = [], 0
+    last = ckpt_dir / "last.pt"
+    if last.is_file():
+        state = torch.load(last, map_location=device, weights_only=False)
+        diff = {k: (state["fingerprint"].get(k), v) for k, v in fingerprint.items() if state["fingerprint"].get(k) != v}
+        if diff:
+            lines = ", ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in sorted(diff.items()))
+            raise JobFailed(f"{out_dir} holds a run with another config; not resuming ({lines}); use a new out_dir")
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        torch.set_rng_state(state["torch_rng"])
+        history, start_epoch = state["history"], state["epoch"]
+        log.info("resumed from %s at epoch %d", last, start_epoch)
+    log.info("model: %d parameters, device %s", count_parameters(model), device)
+
+    val_loader = _loader(datasets["val"], config.eval.batch_size, o.num_workers) if len(datasets["val"]) else None
+    n_train = len(datasets["train"])
+    for epoch in range(start_epoch, o.epochs):
+        start = time.perf_counter()
+        sampler = EpochSampler(n_train, seed=config.seed, epoch=epoch)
+        loader = _loader(datasets["train"], o.batch_size, o.num_workers, sampler=sampler,
+                         drop_last=n_train > o.batch_size, seed=config.seed + epoch)
+        lr = optimizer.param_groups[0]["lr"]
+        train_losses = train_epoch(model, loader, optimizer, config.loss, device, grad_clip=o.grad_clip)
+        scheduler.step()
+        val_losses = evaluate_losses(model, val_loader, config.loss, device) if val_loader else {}
+        seconds = time.perf_counter() - start
+        history.append({"epoch": epoch + 1, "lr": lr, "train": train_losses, "val": val_losses, "seconds": seconds,
+                        "step_seconds": seconds / max(1, len(loader))})
+        log.info("epoch %d/%d  loss %.4f (xyz %.4f mask %.4f err %.4f)  val %s  %.1f s", epoch + 1, o.epochs,
+                 train_losses["loss"], train_losses["xyz"], train_losses["mask"], train_losses["error"],
+                 f"{val_losses['loss']:.4f}" if val_losses else "-", seconds)
+        state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+                 "epoch": epoch + 1, "history": history, "torch_rng": torch.get_rng_state(),
+                 "fingerprint": fingerprint}
+        _save_checkpoint(last, state)
+        _save_checkpoint(ckpt_dir / f"epoch_{epoch + 1:03d}.pt", state)
+    _write_json(out / "history.json", history)
+
+    start = time.perf_counter()
+    test_loader = _loader(datasets["test"], config.eval.batch_size, o.num_workers)
+    records, samples = evaluate_poses(model, test_loader, source.objects, config.pnp, device, seed=config.seed,
+                                      n_samples=config.eval.n_panels)
+    names = _object_names(source)
+    metrics = summarize(records, names)
+    metrics.update(thesis_reference=THESIS_REFERENCE, epochs=len(history), device=str(device),
+                   crops={k: len(v) for k, v in splits.items()},
+                   final_train_loss=history[-1]["train"]["loss"] if history else None,
+                   final_val_loss=(history[-1]["val"] or {}).get("loss") if history else None,
+                   train_seconds=float(sum(h["seconds"] for h in history)))
+    _write_json(out / "metrics.json", metrics)
+    _write_json(out / "records.json", records)
+    figures = write_figures(out, records, samples, names)
+    log.info("evaluated %d test crops in %.1f s: median te %s mm, median re %s deg, ADD(-S) recall %.3f, "
+             "pose found %.3f; wrote metrics.json, %s", len(records), time.perf_counter() - start,
+             _fmt(metrics["median_te_mm"]), _fmt(metrics["median_re_deg"]), metrics["add_recall"],
+             metrics["pose_found"], ", ".join(figures))
+    return metrics
+
+
+def _fmt(value) -> str:
+    return "n/a" if value is None else f"{value:.1f}"
+
+
+@hydra.main(config_path=CONF_DIR, config_name="train", version_base="1.3")
+@entry_point
+def main(cfg: DictConfig) -> None:
+    config = stage_config(cfg, "train", TrainConfig)
+    device = resolve_device(cfg.device)
+    source = open_frame_source(cfg.data)
+    run_training(cfg.data, source, config, cfg.out_dir, device)
+
+
+if __name__ == "__main__":
+    main()
