@@ -54,3 +54,46 @@ def contact_sheet(tiles: Sequence[np.ndarray], labels: Sequence[str], *, columns
         cv2.putText(sheet, label[: max(1, tw // 8)], (x + 4, y + label_height - 6), cv2.FONT_HERSHEY_SIMPLEX,
                     0.45, (0, 0, 0), 1, cv2.LINE_AA)
     return sheet
+
+
+def colorize_depth(depth: np.ndarray) -> np.ndarray:
+    """(H, W) metres -> (H, W, 3) uint8 turbo colours (near = red), black where there is no depth."""
+    valid = depth > 0
+    out = np.zeros((*depth.shape, 3), np.uint8)
+    if valid.any():
+        lo, hi = np.percentile(depth[valid], [1, 99])
+        scaled = np.clip((depth - lo) / max(hi - lo, 1e-6), 0, 1)
+        out = cv2.applyColorMap(((1 - scaled) * 255).astype(np.uint8), cv2.COLORMAP_TURBO)[..., ::-1].copy()
+        out[~valid] = 0
+    return out
+
+
+def instance_palette(n: int) -> np.ndarray:
+    """(n + 1, 3) uint8 distinct colours, 0 = black background."""
+    hues = (np.arange(n) * 0.618034) % 1.0
+    hsv = np.stack([hues * 179, np.full(n, 200), np.full(n, 255)], axis=1).astype(np.uint8)[None]
+    colours = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0]
+    return np.vstack([[0, 0, 0], colours]).astype(np.uint8)
+
+
+def colorize_instances(instance: np.ndarray) -> np.ndarray:
+    return instance_palette(int(instance.max()) if instance.size else 0)[instance]
+
+
+def colorize_xyz(xyz: np.ndarray, instance: np.ndarray, ranges: dict[int, tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """Canonical coordinates as colours, normalised per instance by its model's bbox (Eq. 4.2)."""
+    out = np.zeros((*xyz.shape[:2], 3), np.uint8)
+    for k, (lo, size) in ranges.items():
+        mask = instance == k
+        out[mask] = (np.clip((xyz[mask] - lo) / np.maximum(size, 1e-9), 0, 1) * 255).astype(np.uint8)
+    return out
+
+
+def visible_overlay(rgb: np.ndarray, visib_bits: np.ndarray, instance_ids: Sequence[int]) -> np.ndarray:
+    """The image darkened, each instance's visible mask tinted in its palette colour."""
+    palette = instance_palette(max(instance_ids, default=0))
+    out = (rgb.astype(np.float32) * 0.35)
+    for k in instance_ids:
+        mask = ((visib_bits >> np.uint64(k - 1)) & np.uint64(1)).astype(bool)
+        out[mask] = 0.35 * rgb[mask] + 0.65 * palette[k]
+    return out.astype(np.uint8)

@@ -52,10 +52,13 @@ def shard_failure(shard_id: int) -> str:
     return f"shards/{shard_id:06d}.failed.json"
 
 
-def compressor(dtype: np.dtype) -> BloscCodec:
+DEFAULT_CLEVEL = 3
+
+
+def compressor(dtype: np.dtype, clevel: int = DEFAULT_CLEVEL) -> BloscCodec:
     """Blosc/zstd; bit-shuffle for multi-byte numbers and bit planes, byte shuffle for uint8 images."""
     shuffle = BloscShuffle.shuffle if np.dtype(dtype).itemsize == 1 else BloscShuffle.bitshuffle
-    return BloscCodec(cname="zstd", clevel=3, shuffle=shuffle)
+    return BloscCodec(cname="zstd", clevel=clevel, shuffle=shuffle)
 
 
 @dataclass(frozen=True)

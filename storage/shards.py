@@ -28,9 +28,9 @@ class ShardWriter:
     """Writes one shard; anything already at its path (an earlier, uncommitted attempt) is removed."""
 
     def __init__(self, location: Location, shard_id: int, n_frames: int, height: int, width: int,
-                 attrs: dict[str, Any] | None = None):
+                 attrs: dict[str, Any] | None = None, clevel: int = schema.DEFAULT_CLEVEL):
         self.location, self.shard_id, self.n_frames = location, shard_id, n_frames
-        self.height, self.width = height, width
+        self.height, self.width, self.clevel = height, width, clevel
         self.path = schema.shard_group(shard_id)
         location.remove(schema.shard_commit(shard_id))
         location.remove(self.path)
@@ -45,7 +45,7 @@ class ShardWriter:
                 shape = spec.frame_shape(height, width)
                 self.images[name] = self.group.create_array(
                     name, shape=(n_frames, *shape), chunks=(1, *shape), dtype=spec.dtype,
-                    compressors=schema.compressor(np.dtype(spec.dtype)), fill_value=0,
+                    compressors=schema.compressor(np.dtype(spec.dtype), clevel), fill_value=0,
                     attributes={"unit": spec.unit})
                 self.hashers[name] = hashlib.blake2b(digest_size=16)
         self.small: dict[str, list] = {name: [] for name, spec in schema.FRAME_ARRAYS.items() if not spec.per_frame_chunk}
@@ -93,7 +93,7 @@ class ShardWriter:
         for name, spec, values in tables:
             data = np.asarray(values, dtype=spec.dtype).reshape(len(values), *spec.shape)
             array = self.group.create_array(name, shape=data.shape, chunks=data.shape if data.size else None,
-                                            dtype=spec.dtype, compressors=schema.compressor(data.dtype),
+                                            dtype=spec.dtype, compressors=schema.compressor(data.dtype, self.clevel),
                                             fill_value=0, attributes={"unit": spec.unit})
             if data.size:
                 array[...] = data
