@@ -139,8 +139,8 @@ def sample_surface(values: np.ndarray, valid: np.ndarray, points: np.ndarray) ->
 
     values : (H, W, C) float (e.g. xyz); valid : (H, W) bool (pixels of the surface);
     points : (..., 2) (x, y) positions, pixel centres at integers.
-    Returns (..., C) float32 values (0 where not ok) and (...,) bool ``ok``: all four pixels
-    around the position are valid. Interpolating only between surface pixels keeps each
+    Returns (..., C) float32 values (0 where not ok) and (...,) bool ``ok``: the pixels
+    around the position that carry weight are all valid. Interpolating only between surface pixels keeps each
     value the surface point seen at that position (to second order), so correspondences stay
     exact; the price is a silhouette eroded by under one source pixel. (Nearest-pixel values
     at the silhouette, or averaging the valid neighbours, pull boundary points inwards and bias
@@ -148,16 +148,20 @@ def sample_surface(values: np.ndarray, valid: np.ndarray, points: np.ndarray) ->
     """
     h, w = valid.shape
     x, y = points[..., 0], points[..., 1]
+    x = np.where(np.abs(x - np.round(x)) < 1e-6, np.round(x), x)
+    y = np.where(np.abs(y - np.round(y)) < 1e-6, np.round(y), y)
     x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
-    ok = (x0 >= 0) & (x0 + 1 < w) & (y0 >= 0) & (y0 + 1 < h)
-    xa, ya = x0[ok], y0[ok]
-    ok[ok] = valid[ya, xa] & valid[ya, xa + 1] & valid[ya + 1, xa] & valid[ya + 1, xa + 1]
+    fx, fy = x - x0, y - y0
+    x1, y1 = x0 + (fx > 0), y0 + (fy > 0)  # a neighbour of weight 0 need not be on the surface
+    ok = (x0 >= 0) & (x1 < w) & (y0 >= 0) & (y1 < h)
+    xa, ya, xb, yb = x0[ok], y0[ok], x1[ok], y1[ok]
+    ok[ok] = valid[ya, xa] & valid[ya, xb] & valid[yb, xa] & valid[yb, xb]
     out = np.zeros(x.shape + values.shape[2:], np.float32)
-    xa, ya = x0[ok], y0[ok]
-    fx, fy = (x[ok] - xa)[:, None], (y[ok] - ya)[:, None]
+    xa, ya, xb, yb = x0[ok], y0[ok], x1[ok], y1[ok]
+    gx, gy = fx[ok][:, None], fy[ok][:, None]
     v = values.astype(np.float64) if values.dtype != np.float64 else values
-    out[ok] = ((v[ya, xa] * (1 - fx) + v[ya, xa + 1] * fx) * (1 - fy)
-               + (v[ya + 1, xa] * (1 - fx) + v[ya + 1, xa + 1] * fx) * fy)
+    out[ok] = ((v[ya, xa] * (1 - gx) + v[ya, xb] * gx) * (1 - gy)
+               + (v[yb, xa] * (1 - gx) + v[yb, xb] * gx) * gy)
     return out, ok
 
 

@@ -108,7 +108,8 @@ def solve_pnp(model_pts: np.ndarray, image_pts: np.ndarray, K: np.ndarray, *, th
         return PoseEstimate(None, "RANSAC found no pose with enough inliers", n, 0 if inliers is None else len(inliers))
     inl = inliers.ravel()
     if config.refine:
-        rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
+        rvec, tvec, inl = refine_pose(obj, img, K, rvec, tvec, inl, threshold_px=threshold_px,
+                                      min_points=config.min_points)
     T = np.eye(4)
     T[:3, :3] = cv2.Rodrigues(rvec)[0]
     T[:3, 3] = np.asarray(tvec, np.float64).ravel()
@@ -117,6 +118,33 @@ def solve_pnp(model_pts: np.ndarray, image_pts: np.ndarray, K: np.ndarray, *, th
     if T[2, 3] <= 0:
         return PoseEstimate(None, "PnP put the object behind the camera", n, len(inl))
     return PoseEstimate(T, "ok", n, len(inl))
+
+
+def reprojection_residuals(obj: np.ndarray, img: np.ndarray, K: np.ndarray, rvec, tvec) -> np.ndarray:
+    """(P,) pixel distance between ``img`` and the projection of ``obj`` under (rvec, tvec)."""
+    proj, _ = cv2.projectPoints(obj, rvec, tvec, K, None)
+    return np.linalg.norm(proj[:, 0] - img, axis=1)
+
+
+def refine_pose(obj: np.ndarray, img: np.ndarray, K: np.ndarray, rvec, tvec, inliers: np.ndarray, *,
+                threshold_px: float, min_points: int = 6, rounds: int = 3, floor_px: float = 0.1):
+    """LM refinement with shrinking inlier sets: refine on the inliers, then keep the points
+    within 3 robust sigmas (1.4826 MAD of the inliers' residuals, at least ``floor_px``, at most
+    ``threshold_px``) and refine again. Outliers that RANSAC let in by chance (within its
+    threshold) would otherwise tilt the pose by tenths of a degree.
+    Returns (rvec, tvec, inlier indices).
+    """
+    inl = np.asarray(inliers).ravel()
+    for _ in range(rounds):
+        rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
+        r = reprojection_residuals(obj, img, K, rvec, tvec)
+        sigma = 1.4826 * float(np.median(r[inl]))
+        keep = np.nonzero(r < min(max(3.0 * sigma, floor_px), threshold_px))[0]
+        if len(keep) < min_points or np.array_equal(keep, inl):
+            return rvec, tvec, inl
+        inl = keep
+    rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
+    return rvec, tvec, inl
 
 
 def pose_from_prediction(xyz_n: np.ndarray, mask_prob: np.ndarray, crop_to_image: np.ndarray, K: np.ndarray,

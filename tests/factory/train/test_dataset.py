@@ -1,0 +1,102 @@
+import pickle
+
+import numpy as np
+import pytest
+import torch
+
+from factory.config import ConfigError
+from factory.train.crops import CropConfig
+from factory.train.dataset import (CropDataset, CropRef, EpochSampler, FrameSource, PerProcess, SplitConfig,
+                                   index_crops, split_crops)
+
+
+def refs_of(n_scenes: int, views: int, per_view: int = 2, variants: int = 0) -> list[CropRef]:
+    refs, index = [], 0
+    for s in range(n_scenes):
+        for v in range(views):
+            for k in range(per_view):
+                variant = (s * 7 + k) % variants if variants else -1
+                refs.append(CropRef(index, k + 1, 1 + k, variant, repr((s // 10, s))))
+            index += 1
+    return refs
+
+
+def test_split_puts_no_scene_in_two_splits():
+    refs = refs_of(40, 5)
+    splits = split_crops(refs, SplitConfig(), seed=3)
+    scenes = {name: {r.scene for r in rs} for name, rs in splits.items()}
+    assert not scenes["train"] & scenes["val"] and not scenes["train"] & scenes["test"]
+    assert not scenes["val"] & scenes["test"]
+    assert sum(len(rs) for rs in splits.values()) == len(refs)
+    assert len(scenes["test"]) == 4 and len(scenes["val"]) == 4
+    assert splits == split_crops(refs, SplitConfig(), seed=3)
+    assert splits["test"] != split_crops(refs, SplitConfig(), seed=4)["test"]
+
+
+def test_split_by_variant_tests_only_unseen_variants():
+    refs = refs_of(60, 3, variants=5)
+    splits = split_crops(refs, SplitConfig(by_variant=True, heldout_variants=0.2, test_fraction=0.3), seed=0)
+    seen = {(r.obj_id, r.variant_id) for name in ("train", "val") for r in splits[name]}
+    tested = {(r.obj_id, r.variant_id) for r in splits["test"]}
+    assert tested and not seen & tested
+    train_scenes = {r.scene for r in splits["train"]}
+    assert not train_scenes & {r.scene for r in splits["test"]}
+    with pytest.raises(ValueError, match="two or more"):
+        split_crops(refs_of(10, 2), SplitConfig(by_variant=True), seed=0)
+
+
+def test_split_needs_two_scenes_and_valid_fractions():
+    with pytest.raises(ValueError, match="at least 2 scenes"):
+        split_crops(refs_of(1, 4), SplitConfig(), seed=0)
+    with pytest.raises(ConfigError, match="test_fraction"):
+        SplitConfig(val_fraction=0.5, test_fraction=0.5)
+
+
+def test_index_respects_visibility_and_targets(source):
+    everything = index_crops(source, CropConfig(min_visib_fract=0.0, min_px_visib=1))
+    strict = index_crops(source, CropConfig(min_visib_fract=0.95, min_px_visib=1))
+    n_instances = sum(len(source.instances(i)) for i in range(len(source)))
+    assert len(everything) == n_instances
+    assert 0 < len(strict) < len(everything)
+    for ref in strict:
+        inst = next(g for g in source.instances(ref.index) if g.instance_id == ref.instance_id)
+        assert inst.visib_fract >= 0.95
+
+
+def test_source_satisfies_the_protocol_and_pickles(source):
+    assert isinstance(source, FrameSource)
+    clone = pickle.loads(pickle.dumps(source))
+    assert np.array_equal(clone.frame(1).rgb, source.frame(1).rgb)
+
+
+def _opened():
+    return object()
+
+
+def test_per_process_value_is_rebuilt_after_pickling():
+    handle = PerProcess(_opened)
+    first = handle.get()
+    assert handle.get() is first
+    clone = pickle.loads(pickle.dumps(handle))
+    assert clone.get() is not first
+
+
+def test_epoch_sampler_is_a_function_of_seed_and_epoch():
+    a = list(EpochSampler(50, seed=1, epoch=2))
+    assert a == list(EpochSampler(50, seed=1, epoch=2))
+    assert sorted(i for _, i in a) == list(range(50)) and {e for e, _ in a} == {2}
+    assert a != list(EpochSampler(50, seed=1, epoch=3))
+
+
+def test_worker_processes_yield_the_same_batches(tiny_source):
+    """Two workers (each opening the source lazily, augmenting by key) give the batches of none."""
+    from factory.train.augment import AugmentConfig
+    config = CropConfig(size=32)
+    ds = CropDataset(tiny_source, index_crops(tiny_source, config), config, AugmentConfig(aug_prob=1.0), seed=0)
+    batches = []
+    for workers in (0, 2):
+        loader = torch.utils.data.DataLoader(ds, batch_size=4, sampler=EpochSampler(len(ds), seed=0, epoch=1),
+                                             num_workers=workers)
+        batches.append([torch.cat([b["xyz"], b["rgb"]], 1) for b in loader])
+    assert len(batches[0]) == len(batches[1])
+    assert all(torch.equal(a, b) for a, b in zip(*batches))

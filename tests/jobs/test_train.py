@@ -1,0 +1,138 @@
+import json
+import subprocess
+import sys
+import types
+
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from factory.config import ConfigError
+from factory.train.crops import CropConfig
+from factory.train.loop import EvalConfig, OptimConfig, TrainConfig
+from factory.train.model import ModelConfig
+from jobs.common import CONF_DIR, JobFailed, stage_config
+from jobs.train import run_training
+from jobs.train_data import open_frame_source
+from storage.images import read_image
+from tests.factory.train.synthetic import SyntheticSource
+
+SPEC = "synthetic:scenes-6_views-2_width-160_height-120_focal-170_seed-5"
+
+
+@pytest.fixture(scope="module")
+def source():
+    torch.set_num_threads(1)
+    return open_frame_source(SPEC)
+
+
+def tiny_config(epochs: int, **optim) -> TrainConfig:
+    return TrainConfig(seed=2, crop=CropConfig(size=32), model=ModelConfig(base_channels=8, depth=2),
+                       optim=OptimConfig(epochs=epochs, batch_size=6, lr=3e-3, **optim),
+                       eval=EvalConfig(max_crops=4, n_panels=2))
+
+
+@pytest.mark.slow
+def test_resume_continues_the_same_curve(source, tmp_path):
+    cpu = torch.device("cpu")
+    straight = run_training(SPEC, source, tiny_config(3), str(tmp_path / "a"), cpu)
+    run_training(SPEC, source, tiny_config(1), str(tmp_path / "b"), cpu)
+    resumed = run_training(SPEC, source, tiny_config(3), str(tmp_path / "b"), cpu)
+    ha = json.loads((tmp_path / "a" / "history.json").read_text())
+    hb = json.loads((tmp_path / "b" / "history.json").read_text())
+    assert [h["epoch"] for h in hb] == [1, 2, 3]
+    for a, b in zip(ha, hb):
+        assert a["train"] == b["train"] and a["val"] == b["val"] and a["lr"] == b["lr"]
+    assert ha[0]["train"]["loss"] != ha[2]["train"]["loss"]
+    sa = torch.load(tmp_path / "a" / "checkpoints" / "last.pt", weights_only=False)
+    sb = torch.load(tmp_path / "b" / "checkpoints" / "last.pt", weights_only=False)
+    assert all(torch.equal(sa["model"][k], sb["model"][k]) for k in sa["model"])
+    assert straight["median_te_mm"] == resumed["median_te_mm"]
+    # the finished run is resumable without training; a changed curve key is refused, naming it
+    again = run_training(SPEC, source, tiny_config(3), str(tmp_path / "b"), cpu)
+    assert again["epochs"] == 3
+    with pytest.raises(JobFailed, match="optim.lr"):
+        run_training(SPEC, source, TrainConfig(**{**tiny_config(4).__dict__, "optim": OptimConfig(
+            epochs=4, batch_size=6, lr=1e-3)}), str(tmp_path / "b"), cpu)
+
+
+def test_split_keeps_scenes_apart_in_the_job(source, tmp_path):
+    metrics = run_training(SPEC, source, tiny_config(1), str(tmp_path), torch.device("cpu"))
+    assert metrics["crops"]["test"] == 4 and metrics["crops"]["train"] > 0
+    records = json.loads((tmp_path / "records.json").read_text())
+    assert {"te_mm", "re_deg", "add_ok", "coord_err", "obj_id", "reason"} <= set(records[0])
+    for name in ("te_box.png", "re_box.png", "coord_err_box.png", "panels.png"):
+        assert read_image(tmp_path / name).shape[2] == 3
+
+
+@pytest.mark.slow
+def test_forge_train_cli_writes_metrics_and_figures(tmp_path):
+    out = tmp_path / "run"
+    result = subprocess.run([sys.executable, "-m", "jobs.train", f"data={SPEC}", f"out_dir={out}",
+                             "train.optim.epochs=1", "train.crop.size=32", "train.model.base_channels=8",
+                             "train.model.depth=2", "train.eval.max_crops=6", "train.eval.n_panels=2"],
+                            capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert {"median_te_mm", "median_re_deg", "add_recall", "per_object", "overall", "thesis_reference"} <= set(metrics)
+    assert set(metrics["per_object"]) <= {"4", "6"} and metrics["n"] == metrics["crops"]["test"] <= 6
+    assert (out / "checkpoints" / "last.pt").is_file() and (out / "checkpoints" / "epoch_001.pt").is_file()
+    assert "epoch 1/1" in result.stdout + result.stderr
+    assert not (tmp_path / "outputs").exists()
+
+
+def test_forge_train_reports_bad_input_with_exit_code_2(tmp_path):
+    result = subprocess.run([sys.executable, "-m", "jobs.train", f"data={tmp_path}/nowhere", f"out_dir={tmp_path}/o",
+                             "train.crop.bbox=tight"], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert result.returncode == 2 and "train.crop.bbox" in result.stderr
+    result = subprocess.run([sys.executable, "-m", "jobs.train", f"data={tmp_path}/nowhere", f"out_dir={tmp_path}/o"],
+                            capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert result.returncode == 2 and "data" in result.stderr and "does not exist" in result.stderr
+
+
+@pytest.mark.parametrize("option", ["cpu", "gpu"])
+def test_every_train_option_composes_and_validates(option):
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose(config_name="train", overrides=[f"train={option}", "data=x", "out_dir=y"])
+    config = stage_config(cfg, "train", TrainConfig)
+    assert config.crop.size == (64 if option == "cpu" else 128)
+    assert cfg.device == "auto"
+
+
+def test_open_frame_source_dispatches_by_folder(tmp_path, monkeypatch):
+    calls = []
+    fake = SyntheticSource(n_scenes=2, views=1, width=64, height=48, focal=60.0)
+    for module, function in (("storage.shards", "open_run"), ("storage.bop", "open_bop")):
+        mod = types.ModuleType(module)
+        setattr(mod, function, lambda path, f=function: calls.append((f, path)) or fake)
+        monkeypatch.setitem(sys.modules, module, mod)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "run.json").write_text("{}")
+    bop = tmp_path / "bop"
+    (bop / "train_pbr" / "000000").mkdir(parents=True)
+    scene_dir = tmp_path / "split"
+    (scene_dir / "000001").mkdir(parents=True)
+    (scene_dir / "000001" / "scene_gt.json").write_text("{}")
+    assert open_frame_source(str(run)) is fake
+    assert open_frame_source(str(bop)) is fake
+    assert open_frame_source(str(scene_dir)) is fake
+    assert calls == [("open_run", str(run)), ("open_bop", str(bop)), ("open_bop", str(scene_dir))]
+    (tmp_path / "plain").mkdir()
+    with pytest.raises(ConfigError, match="neither a run directory"):
+        open_frame_source(str(tmp_path / "plain"))
+    monkeypatch.setitem(sys.modules, "storage.bop", types.ModuleType("storage.bop"))
+    with pytest.raises(ConfigError, match="open_bop does not exist"):
+        open_frame_source(str(bop))
+    broken = types.ModuleType("storage.shards")
+    broken.open_run = lambda path: object()
+    monkeypatch.setitem(sys.modules, "storage.shards", broken)
+    with pytest.raises(ConfigError, match="without"):
+        open_frame_source(str(run))
+
+
+def test_synthetic_spec_errors_name_the_key():
+    with pytest.raises(ConfigError, match="colour"):
+        open_frame_source("synthetic:colour-red")
+    assert len(open_frame_source("synthetic:scenes-3_views-2_width-64_height-48")) == 6
