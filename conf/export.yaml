@@ -1,0 +1,21 @@
+# forge-export: the committed shards of a run -> a BOP dataset folder (jobs/export_bop.py).
+defaults:
+  - export_schema
+  - hydra_quiet
+  - _self_
+
+run_dir: ???
+out_dir: ???
+bop:
+  split: train_pbr
+  rgb_format: jpg
+  jpeg_quality: 95
+  xyz: true
+  coco: true
+  dataset_name: ""
+cluster:
+  mode: local  # local: Ray on this machine; ray: join cluster.address; serial: no Ray
+  address: auto
+  num_cpus: null
+  max_in_flight: 0
+  max_retries: 2
