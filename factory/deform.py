@@ -292,6 +292,11 @@ class CanonicalModel:
         return _unique_edges(self.model.faces)[0]
 
     @cached_property
+    def edge_ends(self) -> tuple:
+        """``edges[:, 0]`` and ``edges[:, 1]`` as contiguous (E,) arrays."""
+        return np.ascontiguousarray(self.edges[:, 0]), np.ascontiguousarray(self.edges[:, 1])
+
+    @cached_property
     def edge_lengths(self) -> np.ndarray:
         """(E,) float64 metres, canonical length of each of ``edges``."""
         v = self.model.vertices
@@ -329,10 +334,17 @@ class CanonicalModel:
     def thickness(self) -> np.ndarray:
         """(V,) float64 metres: distance from each vertex, inwards along minus its normal, to the
         next surface (the local wall-to-wall thickness); the diameter where the ray escapes."""
-        v, n, d = self.model.vertices, self.vertex_normals, self.diameter
-        start = 1e-4 * d
-        hits = RayScene([(v, self.model.faces)]).first_hits(v - start * n, -n)
-        return np.where(hits.hit, hits.t + start, d)
+        v, n, d, faces = self.model.vertices, self.vertex_normals, self.diameter, self.model.faces
+        origins = v - 1e-4 * d * n
+        hits = RayScene([(v, faces)]).first_hits(origins, -n)
+        # Embree reports t in float32; recompute it in float64 on the triangle it found, so the
+        # value does not depend on the CPU's Embree code path.
+        prim = np.where(hits.hit, hits.prim, 0)
+        corner = v[faces[prim, 0]]
+        normal = _face_cross(v, faces[prim])
+        denom = np.einsum("ij,ij->i", normal, -n)
+        t = np.einsum("ij,ij->i", normal, corner - origins) / np.where(denom != 0, denom, 1.0)
+        return np.where(hits.hit & (denom != 0), np.abs(t) + 1e-4 * d, d)
 
     @cached_property
     def volume(self) -> float:
@@ -364,15 +376,23 @@ def _unique_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.stack([uniq // n, uniq % n], axis=1), inverse.reshape(faces.shape)
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (N, 3) arrays (faster than ``np.cross`` for this shape)."""
+    ax, ay, az = a[:, 0], a[:, 1], a[:, 2]
+    bx, by, bz = b[:, 0], b[:, 1], b[:, 2]
+    return np.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=1)
+
+
 def _face_cross(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(F, 3) cross products ``(v1 - v0) x (v2 - v0)``: twice the area times the unit normal."""
     v0, v1, v2 = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
-    return np.cross(v1 - v0, v2 - v0)
+    return _cross(v1 - v0, v2 - v0)
 
 
 def _signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
-    v0, v1, v2 = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
-    return float(np.einsum("ij,ij->", v0, np.cross(v1, v2)) / 6.0)
+    """Enclosed volume (m^3) of a closed, outward-wound mesh: sum of v0 . (v1 - v0) x (v2 - v0) / 6."""
+    v0 = vertices[faces[:, 0]]
+    return float(np.einsum("ij,ij->", v0, _face_cross(vertices, faces))) / 6.0
 
 
 def _is_closed_manifold(faces: np.ndarray) -> bool:
@@ -844,7 +864,7 @@ def rotate(vectors: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
     unit = rotvec / np.where(angle > 0, angle, 1.0)
     cos, sin = np.cos(angle), np.sin(angle)
     along = np.einsum("ij,ij->i", unit, vectors)[:, None]
-    return vectors * cos + np.cross(unit, vectors) * sin + unit * along * (1.0 - cos)
+    return vectors * cos + _cross(unit, vectors) * sin + unit * (along * (1.0 - cos))
 
 
 def bend_vertices(points: np.ndarray, chain: BoneChain, frame: ChainFrame, *,
@@ -904,8 +924,10 @@ def _smoothstep(x: np.ndarray) -> np.ndarray:
 
 
 def noise_offsets(canonical: CanonicalModel, cfg: NoiseConfig, *, rng: np.random.Generator) -> Optional[np.ndarray]:
-    """(V, 3) float64 metres: distorted fractal noise along the canonical vertex normals, or None
-    when ``cfg.strength`` is 0. Peak |offset| <= strength * diameter."""
+    """(V, 3) float64 metres: distorted fractal noise evaluated at the canonical positions (in
+    units of ``scale * diameter``, randomly shifted) times ``strength * diameter``, along
+    ``canonical.displacement_normals`` (smoothed, so thin folds stay closed); None when
+    ``cfg.strength`` is 0. Peak |offset| <= strength * diameter. Draws: table, shift, region."""
     if cfg.strength <= 0:
         return None
     perm = permutation_table(rng=rng)
@@ -1018,19 +1040,22 @@ def variant_stats(canonical: CanonicalModel, vertices: np.ndarray, rotvec: Optio
     """Quality numbers of deformed ``vertices`` (V, 3); ``rotvec`` (V, 3) is the bend's frame
     rotation per vertex (None: no bend), used to tell a fold-over from a turned surface."""
     faces = canonical.model.faces
-    lengths = np.linalg.norm(vertices[canonical.edges[:, 0]] - vertices[canonical.edges[:, 1]], axis=1)
-    strain = np.abs(lengths / canonical.edge_lengths - 1.0)
-    cross = _face_cross(vertices, faces)
+    columns = np.ascontiguousarray(vertices.T)  # (3, V): 1-D gathers are the fast ones
+    e0, e1 = canonical.edge_ends
+    dx, dy, dz = (c[e0] - c[e1] for c in columns)
+    strain = np.abs(np.sqrt(dx * dx + dy * dy + dz * dz) / canonical.edge_lengths - 1.0)
+    v0 = vertices[faces[:, 0]]
+    cross = _cross(vertices[faces[:, 1]] - v0, vertices[faces[:, 2]] - v0)
     expected = canonical.face_normals
     if rotvec is not None:
         expected = rotate(expected, rotvec[faces[:, 0]])
     flipped = np.einsum("ij,ij->i", cross, expected) < 0
-    area2 = np.linalg.norm(cross, axis=1)
-    collapsed = area2 <= 1e-12 * canonical.diameter ** 2
-    size = vertices.max(0) - vertices.min(0)
+    collapsed = np.einsum("ij,ij->i", cross, cross) <= (1e-12 * canonical.diameter ** 2) ** 2
+    volume = float(np.einsum("ij,ij->", v0, cross)) / 6.0  # as _signed_volume, reusing the cross products
+    size = columns.max(axis=1) - columns.min(axis=1)
     rest = canonical.bbox[1] - canonical.bbox[0]
     return VariantStats(
-        volume_ratio=_signed_volume(vertices, faces) / canonical.volume if canonical.volume else float("nan"),
+        volume_ratio=volume / canonical.volume if canonical.volume else float("nan"),
         edge_strain_mean=float(strain.mean()), edge_strain_max=float(strain.max()),
         flipped_fraction=float(flipped.mean()), watertight=bool(canonical.watertight and not collapsed.any()),
         bbox_growth=float(np.linalg.norm(size) / np.linalg.norm(rest)), obj_id=canonical.obj_id)

@@ -5,6 +5,6 @@ bend:
   goal_deg: [-45.0, 45.0]
   limit_deg: [5.0, 15.0]
 noise:
-  strength: 0.002
+  strength: 0.003
 dent:
   count: [0, 0]
