@@ -995,8 +995,9 @@ def _ints(v, n: int) -> bool:
 
 
 class _Checker:
-    def __init__(self, root: Path, split: str, limits: CheckLimits, geometry: bool, every: int, max_violations: int):
-        self.root, self.split, self.limits = root, split, limits
+    def __init__(self, root: Path, split: str, limits: CheckLimits, geometry: bool, every: int, max_violations: int,
+                 progress=None):
+        self.root, self.split, self.limits, self.progress = root, split, limits, progress
         self.geometry, self.every, self.max_violations = geometry, every, max_violations
         self.report = CheckReport(str(root), split)
         self.models: Dict[int, Tuple[np.ndarray, Any]] = {}  # bop id -> (points mm, RayScene) or absent
@@ -1176,14 +1177,15 @@ class _Checker:
         if not split_dir.is_dir():
             self.fail("dataset", split_dir, "layout", f"no split folder '{self.split}'")
             return
-        for entry in sorted(split_dir.iterdir()):
-            if entry.name.startswith("."):
-                continue
+        entries = [e for e in sorted(split_dir.iterdir()) if not e.name.startswith(".")]
+        for done, entry in enumerate(entries, start=1):
             if not (entry.is_dir() and SCENE_RE.match(entry.name)):
                 self.fail("dataset", entry, "layout", "unexpected entry in the split folder (scene folders are named "
                                                       "by 6-digit scene ids)")
-                continue
-            self.check_scene(int(entry.name), entry)
+            else:
+                self.check_scene(int(entry.name), entry)
+            if self.progress is not None:
+                self.progress(done, len(entries))
 
     def check_scene(self, scene_id: int, folder: Path) -> None:
         where = f"scene {scene_id:06d}"
@@ -1476,9 +1478,10 @@ def rotation_err(values) -> float:
 
 
 def check_bop(path, split: str = DEFAULT_SPLIT, *, geometry: bool = True, every: int = 1,
-              max_violations: int = 1000, limits: CheckLimits = CheckLimits()) -> CheckReport:
+              max_violations: int = 1000, limits: CheckLimits = CheckLimits(), progress=None) -> CheckReport:
     """Validate the BOP dataset at ``path`` (its ``split``): layout and names, JSON keys and types,
     masks (0/255, image size), gt_info against the masks, and (``geometry``) each gt's model at its
-    pose against its masks and the depth image. ``every``: check every n-th image of a scene."""
+    pose against its masks and the depth image. ``every``: check every n-th image of a scene;
+    ``progress(scenes_done, n_scenes)`` is called after each scene."""
     require(every >= 1, "every", f"must be >= 1, got {every}")
-    return _Checker(Path(path), split, limits, geometry, every, max_violations).run()
+    return _Checker(Path(path), split, limits, geometry, every, max_violations, progress).run()

@@ -1,0 +1,62 @@
+"""``forge-check-bop``: validate a BOP dataset folder against the format's rules and its own geometry.
+
+    forge-check-bop DATASET                      # split train_pbr
+    forge-check-bop DATASET --split test --every 10 --no-geometry
+
+Prints one line per violation (scene, image, gt index, file, check, what is wrong) and a
+summary. Exit code 0: no violation; 1: violations; 2: no such folder or a bad argument.
+"""
+import argparse
+import sys
+from pathlib import Path
+
+from tqdm import tqdm
+
+from storage.bop import DEFAULT_SPLIT, check_bop
+
+
+def parse_args(argv):
+    parser = argparse.ArgumentParser(prog="forge-check-bop", description=__doc__.split("\n\n")[0])
+    parser.add_argument("dataset", help="BOP dataset folder (holds camera.json, models/, the split folder)")
+    parser.add_argument("--split", default=DEFAULT_SPLIT, help=f"split folder to check (default {DEFAULT_SPLIT})")
+    parser.add_argument("--no-geometry", action="store_true",
+                        help="skip the model checks (projected points in masks, depth against the model surface)")
+    parser.add_argument("--every", type=int, default=1, help="check every n-th image of each scene (default 1)")
+    parser.add_argument("--max-violations", type=int, default=1000, help="stop after this many violations")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    if args.every < 1:
+        parser.error(f"--every must be >= 1, got {args.every}")
+    if args.max_violations < 1:
+        parser.error(f"--max-violations must be >= 1, got {args.max_violations}")
+    return args
+
+
+def run(argv) -> int:
+    """The command on ``argv`` (without the program name); returns the exit code."""
+    args = parse_args(argv)
+    root = Path(args.dataset)
+    if not root.is_dir():
+        print(f"error: {root}: no such folder", file=sys.stderr)
+        return 2
+    bar = tqdm(desc="scenes", unit="scene", disable=args.quiet, dynamic_ncols=True, mininterval=1.0)
+
+    def progress(done, total):
+        bar.total = total
+        bar.update(done - bar.n)
+
+    report = check_bop(root, args.split, geometry=not args.no_geometry, every=args.every,
+                       max_violations=args.max_violations, progress=progress)
+    bar.close()
+    for violation in report.violations:
+        print(violation)
+    print(report.summary())
+    return 0 if report.ok else 1
+
+
+def main() -> None:
+    sys.exit(run(sys.argv[1:]))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,53 @@
+"""``forge-check-bop``: exit codes and the lines that name scene, image and gt."""
+import json
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from jobs.check_bop import run
+from storage import bop
+from tests.storage.bop_run import build_run
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory, household):
+    built = build_run(tmp_path_factory.mktemp("run"), household, committed=(0,))
+    root = tmp_path_factory.mktemp("bop") / "ds"
+    store_config = bop.BopExportConfig()
+    from storage.runstore import RunStore
+    store = RunStore(built.url)
+    plan = bop.plan_export(store, root, store_config)
+    bop.prepare_dataset(store, root, store_config, plan)
+    bop.export_shard_from(built.url, root, 0, store_config, dataset_name="ds", date="")
+    return root
+
+
+def test_passes_on_an_export(dataset, capsys):
+    assert run([str(dataset), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "1 scenes, 3 images, 9 gts" in out and out.strip().endswith("OK")
+
+
+def test_fails_naming_scene_image_and_gt(dataset, tmp_path, capsys):
+    root = tmp_path / "ds"
+    shutil.copytree(dataset, root)
+    path = root / "train_pbr/000000/scene_gt_info.json"
+    infos = json.loads(path.read_text())
+    infos["2"][0]["px_count_visib"] += 7
+    path.write_text(bop.bop_json_text(infos))
+    assert run([str(root), "--quiet", "--no-geometry"]) == 1
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert any(line.startswith("scene 000000 image 000002 gt 0: train_pbr/000000/mask_visib/000002_000000.png: "
+                               "[gt_info]") and "px_count_visib" in line for line in lines), lines
+    assert "violations" in lines[-1]
+
+
+def test_usage_errors_exit_2_and_a_missing_split_is_a_violation(dataset, tmp_path, capsys):
+    assert run([str(tmp_path / "nowhere")]) == 2
+    assert run([str(dataset), "--quiet", "--split", "test"]) == 1
+    assert "no split folder 'test'" in capsys.readouterr().out
+    result = subprocess.run([sys.executable, "-m", "jobs.check_bop", str(dataset), "--every", "0"],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2 and "--every" in result.stderr
