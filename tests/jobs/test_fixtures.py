@@ -1,0 +1,55 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import trimesh
+
+
+def run_job(*args, cwd):
+    return subprocess.run([sys.executable, "-m", "jobs.fixtures", *args], cwd=cwd, capture_output=True, text=True, timeout=300)
+
+
+@pytest.mark.slow
+def test_forge_fixture_writes_everything_for_an_object(tmp_path):
+    out = tmp_path / "out"
+    result = run_job("objects=household", "objects.names=[teabox]", "type=auto", f"out_dir={out}",
+                     "checks.samples=4000", "sheet_dpi=200", "preview_size=96", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr + result.stdout
+    folder = out / "000006_teabox"
+    record = json.loads((folder / "fixture.json").read_text())
+    assert record["type"] == "slider" and record["checks_passed"]
+    T = np.array(record["tags"][0]["T_tag_obj"]["6"])
+    assert np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9)
+    stl = trimesh.load(folder / "fixture.stl")
+    assert stl.is_watertight and stl.extents.max() > 100  # millimetres
+    # the STL's frame is the object frame: the tag origin lies on the fixture's surface region
+    T_obj_tag = np.linalg.inv(T)
+    assert stl.bounds[0, 2] <= T_obj_tag[2, 3] * 1000 <= stl.bounds[1, 2]
+    for name in ("fixture.3mf", "preview.png"):
+        assert (folder / name).stat().st_size > 0
+    assert (out / "tags.png").is_file() and (out / "tags.pdf").is_file()
+    assert "slider" in result.stdout and "checks passed" in result.stdout
+    assert not (tmp_path / "outputs").exists()
+
+
+def test_forge_fixture_bad_values_name_the_key(tmp_path):
+    result = run_job("clearance_mm=-0.2", f"out_dir={tmp_path}", cwd=tmp_path)
+    assert result.returncode == 2 and "clearance_mm" in result.stderr
+    result = run_job("type=wobbly", f"out_dir={tmp_path}", cwd=tmp_path)
+    assert result.returncode == 2 and "'type'" in result.stderr
+
+
+@pytest.mark.slow
+def test_forge_fixture_scene_layout_and_printer_option(tmp_path):
+    layout = tmp_path / "scene.yaml"
+    layout.write_text("objects:\n  - {name: teabox, xyz_mm: [0, 0, 37.5], rpy_deg: [0, 0, 15]}\n"
+                      "  - {name: pringles, xyz_mm: [-20, 90, 115]}\n")
+    out = tmp_path / "out"
+    result = run_job(f"layout={layout}", f"out_dir={out}", "fixture/printer=bambu_x1", "checks.samples=4000",
+                     "sheet_dpi=200", "preview_size=96", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr + result.stdout
+    record = json.loads((out / "scene" / "fixture.json").read_text())
+    assert record["type"] == "scene" and set(record["tags"][0]["T_tag_obj"]) == {"6", "4"}  # household ids
+    assert "256" in result.stdout  # the Bambu bed went into the checks
