@@ -17,25 +17,11 @@ import numpy as np
 
 from factory.fixtures.checks import check_fixture
 from factory.fixtures.config import FixtureConfig
-from factory.fixtures.parts import box, to_manifold
+from factory.fixtures.parts import box, scan_like, to_manifold
 from factory.fixtures.topdown import build_topdown
 from factory.objects.household import HOUSEHOLD, build_household_object
-from factory.objects.model import ObjectModel
 
 SIZES = tuple(int(v) for v in os.environ.get("BENCH_FIXTURE_FACES", "10000,100000,1000000").split(","))
-
-
-def scan_like(model: ObjectModel, rng: np.random.Generator) -> ObjectModel:
-    faces = model.faces.copy()
-    centres = model.vertices[faces].mean(axis=1)
-    seeds = centres[rng.choice(len(faces), 8, replace=False)]
-    faces = faces[~(np.linalg.norm(centres[:, None] - seeds[None], axis=2) < 0.004).any(axis=1)]
-    flip = rng.random(len(faces)) < 0.2
-    faces[flip] = faces[flip][:, ::-1]
-    dupes = faces[rng.choice(len(faces), len(faces) // 10, replace=False)]
-    inner = model.faces[rng.random(len(model.faces)) < 0.3] + len(model.vertices)
-    return ObjectModel(obj_id=model.obj_id, name=model.name + "-scan", vertices=np.concatenate([model.vertices, model.vertices * 0.8]),
-                       faces=np.concatenate([faces, dupes, inner]))
 
 
 def naive(model: ObjectModel, cfg: FixtureConfig) -> float:
@@ -53,7 +39,7 @@ def main() -> None:
     for faces in SIZES:
         model = build_household_object(spec, target_vertices=faces // 2)
         baseline = naive(model, cfg)
-        for variant, obj in (("clean", model), ("scan", scan_like(model, np.random.default_rng(0)))):
+        for variant, obj in (("clean", model), ("scan", scan_like(model, rng=np.random.default_rng(0), holes=8, inner=0.3))):
             start = time.perf_counter()
             fixture = build_topdown(obj, cfg, 0)
             built = time.perf_counter()
