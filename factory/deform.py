@@ -23,7 +23,6 @@ from functools import cached_property
 from typing import List, Optional
 
 import numpy as np
-import trimesh
 from scipy.integrate import cumulative_trapezoid
 from scipy.ndimage import gaussian_filter1d
 from scipy.sparse import coo_matrix
@@ -882,6 +881,37 @@ def bend_vertices(points: np.ndarray, chain: BoneChain, frame: ChainFrame, *,
     of the chain is the fixed anchor (R = I, C = its rest position). Points beyond the chain's
     ends (after noise) continue rigidly with the end frame.
     """
+    tables = _bend_tables(chain, frame, smoothing)
+    a, (e1, e2) = frame.axis, frame.perpendicular
+    s_nodes, theta, centre, tangents = tables.s_nodes, tables.theta, tables.centre, tables.tangents
+    rel = points - frame.origin
+    s = rel @ a
+    radial = rel - s[:, None] * a
+    t = np.clip(s, frame.s_min, frame.s_max)
+    theta_p = np.stack([np.interp(t, s_nodes, theta[:, k]) for k in range(2)], axis=1)
+    omega = theta_p[:, :1] * e2 - theta_p[:, 1:] * e1
+    centre_p = np.stack([np.interp(t, s_nodes, centre[:, k]) for k in range(3)], axis=1)
+    beyond = s - t
+    if np.any(beyond):
+        end_tangent = np.where((beyond > 0)[:, None], tangents[-1], tangents[0])
+        centre_p += beyond[:, None] * end_tangent
+    return centre_p + rotate(radial, omega), omega
+
+
+@dataclass(frozen=True)
+class _BendTables:
+    """The posed chain sampled on CELLS_PER_BONE cells per bone: node positions along the axis
+    ``s_nodes`` (M+1,), tangent angles ``theta`` (M+1, 2) rad, per-cell curvature (M, 2) rad/m,
+    centreline ``centre`` and unit ``tangents`` (M+1, 3)."""
+
+    s_nodes: np.ndarray
+    theta: np.ndarray
+    curvature: np.ndarray
+    centre: np.ndarray
+    tangents: np.ndarray
+
+
+def _bend_tables(chain: BoneChain, frame: ChainFrame, smoothing: float) -> _BendTables:
     a, (e1, e2) = frame.axis, frame.perpendicular
     n = chain.n_bones
     length = frame.s_max - frame.s_min
@@ -899,19 +929,21 @@ def bend_vertices(points: np.ndarray, chain: BoneChain, frame: ChainFrame, *,
     tangents = rotate(np.broadcast_to(a, omega_nodes.shape), omega_nodes)
     centre = cumulative_trapezoid(tangents, s_nodes, axis=0, initial=0.0)
     centre += frame.origin + s_nodes[mid] * a - centre[mid]
+    return _BendTables(s_nodes=s_nodes, theta=theta, curvature=curvature, centre=centre, tangents=tangents)
 
+
+def axial_stretch(points: np.ndarray, chain: BoneChain, frame: ChainFrame, *, smoothing: float) -> np.ndarray:
+    """(N,) float64: how much the bend stretches material along the axis at ``points`` (N, 3),
+    ``1 - k_x r_x - k_y r_y`` with the local curvature k (rad/m) and the offset r from the axis
+    towards each bend direction (the Jacobian of ``bend_vertices`` along the axis). Below 0 the
+    inner side of the bend folds through itself; 1 is unstretched."""
+    tables = _bend_tables(chain, frame, smoothing)
     rel = points - frame.origin
-    s = rel @ a
-    radial = rel - s[:, None] * a
-    t = np.clip(s, frame.s_min, frame.s_max)
-    theta_p = np.stack([np.interp(t, s_nodes, theta[:, k]) for k in range(2)], axis=1)
-    omega = theta_p[:, :1] * e2 - theta_p[:, 1:] * e1
-    centre_p = np.stack([np.interp(t, s_nodes, centre[:, k]) for k in range(3)], axis=1)
-    beyond = s - t
-    if np.any(beyond):
-        end_tangent = np.where((beyond > 0)[:, None], tangents[-1], tangents[0])
-        centre_p += beyond[:, None] * end_tangent
-    return centre_p + rotate(radial, omega), omega
+    cells = len(tables.curvature)
+    h = (frame.s_max - frame.s_min) / cells
+    cell = np.clip(((rel @ frame.axis - frame.s_min) / h).astype(np.int64), 0, cells - 1)
+    k = tables.curvature[cell]
+    return 1.0 - k[:, 0] * (rel @ frame.perpendicular[0]) - k[:, 1] * (rel @ frame.perpendicular[1])
 
 
 # --------------------------------------------------------------------------------------------
@@ -1061,45 +1093,68 @@ def variant_stats(canonical: CanonicalModel, vertices: np.ndarray, rotvec: Optio
         bbox_growth=float(np.linalg.norm(size) / np.linalg.norm(rest)), obj_id=canonical.obj_id)
 
 
-def deform(canonical: CanonicalModel, cfg: DeformConfig, *, rng: np.random.Generator) -> Variant:
-    """One variant of ``canonical``: noise and dents displace the canonical surface, then the
-    drawn bone chain bends it. Stages with zero magnitude are skipped, so the ``none`` preset
-    returns the canonical vertices exactly. Draw order: chain, noise, dents."""
+def _deform(canonical: CanonicalModel, cfg: DeformConfig, rng: np.random.Generator,
+            reject_folds: bool) -> tuple[Optional[Variant], float]:
+    """``deform``, or (None, score) as soon as the drawn chain alone would fold the canonical
+    surface (some vertex with ``axial_stretch <= 0``) when ``reject_folds``; score estimates the
+    excess as ``QualityLimits.excess`` would (1 + 100 x the folded share of vertices)."""
     chain = draw_chain(cfg.bend, rng=rng)
+    frame = None
+    if not chain.is_straight:
+        frame = chain_frame(canonical, cfg.bend.axis)
+        if reject_folds:
+            stretch = axial_stretch(canonical.model.vertices, chain, frame, smoothing=cfg.bend.smoothing)
+            if stretch.min() <= 0.0:
+                return None, 1.0 + 100.0 * float(np.mean(stretch <= 0.0))
     points = canonical.model.vertices
     for offsets in (noise_offsets(canonical, cfg.noise, rng=rng), dent_offsets(canonical, cfg.dent, rng=rng)):
         if offsets is not None:
             points = points + offsets
     rotvec = None
-    if not chain.is_straight:
-        points, rotvec = bend_vertices(points, chain, chain_frame(canonical, cfg.bend.axis),
-                                       smoothing=cfg.bend.smoothing)
+    if frame is not None:
+        points, rotvec = bend_vertices(points, chain, frame, smoothing=cfg.bend.smoothing)
     points = np.array(points, dtype=np.float64)
     stats = variant_stats(canonical, points, rotvec)
     stats = dataclasses.replace(stats, bend_deg=tuple(float(x) for x in np.degrees(chain.total)),
                                 n_bones=chain.n_bones, preset=cfg.preset)
-    return Variant(vertices=points, stats=stats, chain=chain)
+    return Variant(vertices=points, stats=stats, chain=chain), 0.0
+
+
+def deform(canonical: CanonicalModel, cfg: DeformConfig, *, rng: np.random.Generator) -> Variant:
+    """One variant of ``canonical``: noise and dents displace the canonical surface, then the
+    drawn bone chain bends it. Stages with zero magnitude are skipped, so the ``none`` preset
+    returns the canonical vertices exactly. Draw order: chain, noise, dents."""
+    return _deform(canonical, cfg, rng, reject_folds=False)[0]
 
 
 def make_variant(canonical: CanonicalModel, cfg: DeformConfig, *, run_seed: int, variant_index: int) -> Variant:
     """Variant ``variant_index`` of ``canonical`` in run ``run_seed``, bit-identical in any process
-    or order: attempt k draws from ``derive_rng(run_seed, "deform", obj_id, variant_index, k)``.
+    or order: attempt k draws from ``derive_rng(run_seed, "deform", obj_id, variant_index, k)``
+    and is ``deform(canonical, cfg, rng=that generator)``.
 
-    Attempts continue while the variant breaks ``cfg.limits``, up to ``cfg.max_attempts``. When
-    none passes, the draw with the smallest total excess over the limits is returned with
-    ``stats.passed = False`` and its ``violations`` listed (a caller filters; nothing is raised,
-    so one stubborn object does not stop a run).
+    Attempts continue while the variant breaks ``cfg.limits``, up to ``cfg.max_attempts``. With
+    ``max_flipped_fraction == 0`` an attempt whose chain alone folds the canonical surface
+    (``axial_stretch <= 0`` somewhere) is dropped before noise, dents and stats are computed
+    (the cheap test that makes heavy presets affordable). When no attempt passes, the one with
+    the smallest total excess over the limits is returned (computed in full), with
+    ``stats.passed = False`` and its ``violations`` listed: a caller filters; nothing is raised,
+    so one stubborn object does not stop a run.
     """
-    best, best_score = None, math.inf
+    reject_folds = cfg.limits.max_flipped_fraction == 0.0
+    best, best_score, best_attempt = None, math.inf, 0
     for attempt in range(cfg.max_attempts):
-        variant = deform(canonical, cfg, rng=derive_rng(run_seed, STAGE, canonical.obj_id, variant_index, attempt))
-        excess = cfg.limits.excess(variant.stats)
-        score = sum(excess.values())
+        variant, score = _deform(canonical, cfg, derive_rng(run_seed, STAGE, canonical.obj_id, variant_index, attempt),
+                                 reject_folds)
+        if variant is not None:
+            score = sum(cfg.limits.excess(variant.stats).values())
         if score < best_score:
-            best, best_score, best_attempt, best_excess = variant, score, attempt, excess
-        if not excess:
+            best, best_score, best_attempt = variant, score, attempt
+        if variant is not None and score == 0.0:
             break
+    if best is None:
+        best = deform(canonical, cfg, rng=derive_rng(run_seed, STAGE, canonical.obj_id, variant_index, best_attempt))
+    excess = cfg.limits.excess(best.stats)
     stats = dataclasses.replace(best.stats, run_seed=int(run_seed), variant_index=int(variant_index),
-                                attempt=best_attempt, attempts=attempt + 1, passed=not best_excess,
-                                violations=tuple(sorted(best_excess)))
+                                attempt=best_attempt, attempts=attempt + 1, passed=not excess,
+                                violations=tuple(sorted(excess)))
     return Variant(vertices=best.vertices, stats=stats, chain=best.chain)

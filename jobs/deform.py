@@ -80,7 +80,9 @@ def main(cfg: DictConfig) -> None:
     n = job["n_variants"]
     out_dir = job["out_dir"]
     record = {"preset": deform_cfg.preset, "run_seed": job["run_seed"], "n_variants": n,
-              "deform": OmegaConf.to_container(cfg.deform, resolve=True), "objects": []}
+              "config": {"objects": OmegaConf.to_container(cfg.objects, resolve=True),
+                         "deform": OmegaConf.to_container(cfg.deform, resolve=True)},
+              "objects": []}
     rows, tiles, labels = [], [], []
     n_failed = 0
     progress = tqdm(total=n * len(loaded.models), desc=f"deform={deform_cfg.preset}", unit="variant")
@@ -111,7 +113,7 @@ def main(cfg: DictConfig) -> None:
                 f"v{i} {kind}{'' if v.stats.passed else ' FAIL'}" for i, v in enumerate(shown)]
     progress.close()
     print(f"{'id':>5}  {'name':<12} {'vertices':>8} {'prep ms':>8}  {'passed':<7} {'attempts':>8}  "
-          f"{'volume':<11}  {'flip':<6}  strain")
+          f"{'volume':<11}  {'flip max':<6}  strain max")
     print("\n".join(rows))
     write_stats_json(f"{out_dir}/stats.json", record)
     columns = 1 + min(job["sheet_variants"], n)

@@ -12,7 +12,7 @@ import yaml
 
 from factory.config import ConfigError, from_dict
 from factory.deform import (BendConfig, DeformConfig, DentConfig, NoiseConfig, QualityLimits, TopologyConfig,
-                            bend_vertices, canonical_model, chain_frame, deform, dent_offsets, draw_chain, fast_diameter,
+                            axial_stretch, bend_vertices, canonical_model, chain_frame, deform, dent_offsets, draw_chain, fast_diameter,
                             make_variant, noise_offsets, variant_stats, xyz_color)
 from factory.noise import distorted_noise, gradient_noise, permutation_table
 from factory.objects.model import ObjectModel, diameter
@@ -230,6 +230,35 @@ def test_ninety_degree_goal_bends_a_cylinder_by_ninety_degrees(cylinder):
         assert np.allclose(bent, ring, atol=1e-12) and np.allclose(rotvec, 0.0, atol=1e-12)
 
 
+def test_axial_stretch_predicts_folds_of_the_bend(canonical_household):
+    cfg = preset("heavy").bend
+    folded = clean = 0
+    for name in ("pringles", "teabox"):
+        canonical = canonical_household[name]
+        frame = chain_frame(canonical)
+        for seed in range(25):
+            chain = draw_chain(cfg, rng=derive_rng(seed, "stretch-test"))
+            if chain.is_straight:
+                continue
+            stretch = axial_stretch(canonical.model.vertices, chain, frame, smoothing=cfg.smoothing)
+            bent, rotvec = bend_vertices(canonical.model.vertices, chain, frame, smoothing=cfg.smoothing)
+            flipped = variant_stats(canonical, bent, rotvec).flipped_fraction
+            if stretch.min() > 0:
+                assert flipped == 0.0
+                clean += 1
+                # ...and it is the stretch the bend really gives edges that run along the axis
+                e, v = canonical.edges, canonical.model.vertices
+                d = v[e[:, 1]] - v[e[:, 0]]
+                along = np.abs(d @ frame.axis) > 0.95 * np.linalg.norm(d, axis=1)
+                ratio = np.linalg.norm(bent[e[along, 1]] - bent[e[along, 0]], axis=1) / np.linalg.norm(d[along], axis=1)
+                predicted = 0.5 * (stretch[e[along, 0]] + stretch[e[along, 1]])
+                assert np.median(np.abs(ratio - predicted)) < 0.02
+            elif stretch.min() < -0.05:
+                assert flipped > 0.0
+                folded += 1
+    assert folded and clean
+
+
 def test_medium_keeps_volume_within_ten_percent_on_household(canonical_household):
     cfg = preset("medium")
     for name in ("chips", "paste", "pringles", "teabox"):
@@ -331,10 +360,8 @@ def test_dents_push_inwards_locally(canonical_household):
 
 SCRIPT = """
 import hashlib, sys, yaml
-import numpy as np, trimesh
 from factory.config import from_dict
 from factory.deform import DeformConfig, TopologyConfig, canonical_model, make_variant
-from factory.objects.model import ObjectModel
 from factory.objects.household import HOUSEHOLD, build_household_object
 model = build_household_object(HOUSEHOLD[2], target_vertices=800)
 canonical = canonical_model(model, TopologyConfig())
