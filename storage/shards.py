@@ -177,3 +177,73 @@ class ShardReader:
             else:
                 out[name] = array_checksum(array[...])
         return out
+
+
+class RunFrames:
+    """The committed frames of a run as one indexable sequence (the training ``FrameSource``).
+
+    Index order: committed shards by id, frames in shard order. Picklable: shard readers are
+    opened lazily in each process (DataLoader workers open their own).
+    """
+
+    def __init__(self, url: str):
+        from storage.runstore import RunStore
+
+        self.url = url
+        store = RunStore(url)
+        self.location = store.location
+        self.shard_ids = store.committed_shards()
+        counts = [int(store.shard_state(s).record["n_frames"]) for s in self.shard_ids]
+        self._offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        self._readers: dict[int, ShardReader] = {}
+        self._pid = None
+        self._objects = None
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state.update(_readers={}, _pid=None)
+        return state
+
+    def __len__(self) -> int:
+        return int(self._offsets[-1])
+
+    def _locate(self, index: int) -> tuple[ShardReader, int]:
+        if not 0 <= index < len(self):
+            raise IndexError(f"{self.url} has {len(self)} committed frames, asked for {index}")
+        import os
+
+        if self._pid != os.getpid():
+            self._readers, self._pid = {}, os.getpid()
+        slot = int(np.searchsorted(self._offsets, index, side="right") - 1)
+        shard_id = self.shard_ids[slot]
+        if shard_id not in self._readers:
+            self._readers[shard_id] = ShardReader(self.location, shard_id)
+        return self._readers[shard_id], index - int(self._offsets[slot])
+
+    def frame(self, index: int) -> Frame:
+        reader, local = self._locate(index)
+        return reader.frame(local)
+
+    def instances(self, index: int) -> list[InstanceGT]:
+        reader, local = self._locate(index)
+        return reader.instance_gts(local)
+
+    def scene_key(self, index: int) -> tuple[int, int]:
+        reader, local = self._locate(index)
+        return (reader.shard_id, reader.scene_index(local))
+
+    @property
+    def objects(self) -> dict:
+        """obj_id -> ``factory.train.dataset.ObjectEntry`` of every target object of the run."""
+        if self._objects is None:
+            from factory.train.dataset import ObjectEntry
+            from storage.objects_store import StoredObject, stored_object_ids
+
+            self._objects = {obj_id: ObjectEntry.from_model(StoredObject(self.location, obj_id).model)
+                             for obj_id in stored_object_ids(self.location)}
+        return self._objects
+
+
+def open_run(url: str) -> RunFrames:
+    """Frames and GT of the committed shards of the run at ``url``."""
+    return RunFrames(url)

@@ -1,0 +1,75 @@
+"""Scene and renderer speed on the embedded default at 640 x 480, per stage, one core.
+
+Baseline in the same run: pybullet's TinyRenderer ``getCameraImage`` (depth + segmentation
+only, no shadows, no amodal masks, no GT) on the same scene and cameras.
+"""
+import os
+import time
+
+import numpy as np
+
+from factory.bullet_render import render_tiny
+from factory.cameras import CameraConfig
+from factory.deform import DeformConfig, canonical_model, make_variant
+from factory.objects.distractors import distractor_objects
+from factory.objects.household import household_objects
+from factory.physics import ShapeCache
+from factory.render import RenderConfig
+from factory.rng import derive_rng
+from factory.scene import SceneConfig, TargetSource, build_scene
+
+N_VIEWS = int(os.environ.get("BENCH_VIEWS", "6"))
+
+
+def sources(n_variants: int = 2) -> list[TargetSource]:
+    deform = DeformConfig()
+    out = []
+    for model in household_objects():
+        canonical = canonical_model(model, deform.topology)
+        variants = [make_variant(canonical, deform, run_seed=0, variant_index=i).vertices for i in range(n_variants)]
+        out.append(TargetSource(canonical.model, n_variants, lambda i, v=variants: v[i]))
+    return out
+
+
+def bench_scene(targets, distractors, n_targets: int, n_distractors: int, seed: int) -> dict:
+    scene_cfg = SceneConfig(n_targets=n_targets, n_distractors=n_distractors)
+    camera = CameraConfig(n_views=N_VIEWS)
+    render = RenderConfig()
+    cache = ShapeCache()
+    start = time.perf_counter()
+    scene = build_scene(targets, distractors, scene_cfg, camera, render, rng=derive_rng(seed, "bench", n_targets), shape_cache=cache)
+    build = time.perf_counter() - start
+    physics = scene.timings["physics"]
+    timings: dict = {}
+    scene.timings = timings
+    start = time.perf_counter()
+    frames = list(scene.frames(rng=derive_rng(seed, "bench-frames", 0)))
+    render_seconds = time.perf_counter() - start
+    tiny = []
+    surfaces = [p.surface for p in scene.renderer.placed]
+    for T_w2c in scene.views:
+        tiny.append(render_tiny(surfaces, scene.K, T_w2c, camera.width, camera.height)[2])
+    n = len(frames)
+    return {"build": build, "physics": physics,
+            "per_frame_ms": render_seconds / n * 1000, "stages_ms": {k: v / n * 1000 for k, v in timings.items()},
+            "tiny_ms": float(np.median(tiny)) * 1000, "kept": len(scene.objects), "summary": scene.drop_summary,
+            "visible_targets": np.mean([sum(g.visib_fract > 0 for g in f.instances if g.is_target) for f in frames])}
+
+
+def main() -> None:
+    import cv2
+    cv2.setNumThreads(1)
+    start = time.perf_counter()
+    targets = sources()
+    print(f"prepared 7 household objects with 2 variants each in {time.perf_counter() - start:.1f} s")
+    distractors = distractor_objects(n_random_urdfs=40)
+    for n_targets, n_distractors in ((7, 6), (20, 10)):
+        result = bench_scene(targets, distractors, n_targets, n_distractors, seed=1)
+        stages = ", ".join(f"{k} {v:.1f}" for k, v in result["stages_ms"].items())
+        print(f"\n{n_targets} targets + {n_distractors} distractors ({result['summary']}; "
+              f"{result['visible_targets']:.1f} targets visible per view), {N_VIEWS} views at 640 x 480:")
+        print(f"  physics per scene: {result['physics']:.2f} s; whole scene build (physics, views, BVH): {result['build']:.2f} s")
+        print(f"  stages, ms/frame: {stages}")
+        print(f"  full-GT frame: {result['per_frame_ms']:.0f} ms/frame/core  ({1000 / result['per_frame_ms']:.1f} frames/s/core)")
+        print(f"  baseline pybullet TinyRenderer getCameraImage (depth + segmentation only): {result['tiny_ms']:.0f} ms/frame"
+              f"  -> ours / TinyRenderer = {result['per_frame_ms'] / result['tiny_ms']:.2f}x")

@@ -1,0 +1,2 @@
+# An embedded Ray on this machine's cores.
+mode: local

@@ -1,0 +1,355 @@
+"""``forge-generate``: the main job — objects, variants and scene shards as Ray tasks into a run store.
+
+    forge-generate run_dir=PATH_OR_URL seed=N run.n_shards=8 run.scenes_per_shard=4 \\
+        camera.n_views=25 camera.width=640 camera.height=480
+    forge-generate -m deform=light,heavy scene.n_targets=7,20 run_dir=runs/sweep   # one run dir per point
+
+Re-running the same command on the same run directory skips committed work and redoes the
+rest; every array comes out byte-identical to an uninterrupted run's. A deterministic error in
+a shard is recorded in the store and the other shards still commit; the job then exits 1.
+"""
+import dataclasses
+import importlib.metadata
+import logging
+import os
+import time
+import traceback
+from dataclasses import dataclass, field
+from typing import List, Optional
+
+import hydra
+from hydra.core.config_store import ConfigStore
+from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
+from omegaconf import DictConfig
+from tqdm import tqdm
+
+from factory.cameras import CameraConfig
+from factory.config import require, require_choice
+import numpy as np
+
+from factory.deform import CanonicalModel, DeformConfig, TopologyReport, canonical_model, make_variant
+from factory.objects.sets import ObjectsConfig, load_distractors, load_targets
+from factory.physics import ShapeCache
+from factory.render import RenderConfig
+from factory.rng import derive_rng
+from factory.scene import SceneConfig, TargetSource, make_scene
+from jobs.common import CONF_DIR, JobFailed, entry_point, stage_config
+from storage.location import Location
+from storage.objects_store import (StoredObject, object_done, stored_object_ids, variant_chunk_done,
+                                   write_canonical, write_variant_chunk)
+from storage.schema import object_commit
+from storage.runstore import RunConfigMismatch, RunLocked, RunStore
+from storage.shards import ShardWriter
+
+log = logging.getLogger("poseforge.generate")
+
+
+@dataclass
+class RunConfig:
+    """The size of a run. ``n_shards`` may grow when resuming; everything else is fixed per run."""
+
+    n_shards: int = 4
+    scenes_per_shard: int = 2
+    n_variants: int = 8  # deformation variants per target object (0: canonical objects only)
+    variant_chunk: int = 4  # variants per task
+
+    def __post_init__(self):
+        require(self.n_shards >= 1, "n_shards", f"must be at least 1, got {self.n_shards}")
+        require(self.scenes_per_shard >= 1, "scenes_per_shard", f"must be at least 1, got {self.scenes_per_shard}")
+        require(self.n_variants >= 0, "n_variants", f"must be >= 0, got {self.n_variants}")
+        require(self.variant_chunk >= 1, "variant_chunk", f"must be at least 1, got {self.variant_chunk}")
+
+
+@dataclass
+class ClusterConfig:
+    """Where tasks run: ``local`` starts Ray here, ``ray`` joins a cluster at ``address``."""
+
+    mode: str = "local"
+    address: str = "auto"
+    num_cpus: Optional[int] = None  # local: cores to use (default: all)
+    max_in_flight: int = 0  # tasks submitted at once (0: twice the cluster's CPUs)
+    max_retries: int = 2  # retries of a task whose worker died (deterministic errors are not retried)
+
+    def __post_init__(self):
+        require_choice(self.mode, "mode", ["local", "ray"])
+        require(self.num_cpus is None or self.num_cpus >= 1, "num_cpus", f"must be >= 1, got {self.num_cpus}")
+        require(self.max_in_flight >= 0, "max_in_flight", f"must be >= 0, got {self.max_in_flight}")
+        require(self.max_retries >= 0, "max_retries", f"must be >= 0, got {self.max_retries}")
+
+
+@dataclass
+class StorageConfig:
+    """How bytes are stored; not part of the run's identity (checksums are of decoded arrays)."""
+
+    clevel: int = 3
+
+    def __post_init__(self):
+        require(1 <= self.clevel <= 9, "clevel", f"must be in [1, 9], got {self.clevel}")
+
+
+@dataclass
+class DebugConfig:
+    """Fault injection for tests and drills; not part of the run's identity."""
+
+    fail_shards: List[int] = field(default_factory=list)
+
+
+@dataclass
+class GenerateJob:
+    run_dir: str = "runs/demo"
+    seed: int = 0
+    run: RunConfig = field(default_factory=RunConfig)
+    objects: ObjectsConfig = field(default_factory=ObjectsConfig)
+    deform: DeformConfig = field(default_factory=DeformConfig)
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
+    storage: StorageConfig = field(default_factory=StorageConfig)
+    cluster: ClusterConfig = field(default_factory=ClusterConfig)
+    debug: DebugConfig = field(default_factory=DebugConfig)
+
+
+ConfigStore.instance().store(name="generate_schema", node=GenerateJob)
+
+
+@dataclass(frozen=True)
+class Settings:
+    """The typed, validated config every task receives (a plain picklable value)."""
+
+    run_dir: str
+    seed: int
+    run: RunConfig
+    objects: ObjectsConfig
+    deform: DeformConfig
+    scene: SceneConfig
+    camera: CameraConfig
+    render: RenderConfig
+    storage: StorageConfig = field(default_factory=StorageConfig)
+    fail_shards: tuple = ()
+
+    def identity(self) -> dict:
+        """What makes a run this run: stored in run.json and compared on resume."""
+        run = dataclasses.asdict(self.run)
+        del run["n_shards"]
+        return {"seed": self.seed, "run": run, **{key: dataclasses.asdict(getattr(self, key))
+                                                  for key in ("objects", "deform", "scene", "camera", "render")}}
+
+
+def settings_from(cfg: DictConfig) -> tuple[Settings, ClusterConfig]:
+    """Every slice typed and validated before any work; errors name the key."""
+    require(isinstance(cfg.seed, int) and cfg.seed >= 0, "seed", f"must be a non-negative integer, got {cfg.seed}")
+    debug = stage_config(cfg, "debug", DebugConfig)
+    settings = Settings(run_dir=str(cfg.run_dir), seed=int(cfg.seed), run=stage_config(cfg, "run", RunConfig),
+                        objects=stage_config(cfg, "objects", ObjectsConfig), deform=stage_config(cfg, "deform", DeformConfig),
+                        scene=stage_config(cfg, "scene", SceneConfig), camera=stage_config(cfg, "camera", CameraConfig),
+                        render=stage_config(cfg, "render", RenderConfig), storage=stage_config(cfg, "storage", StorageConfig),
+                        fail_shards=tuple(debug.fail_shards))
+    return settings, stage_config(cfg, "cluster", ClusterConfig)
+
+
+# ---------------------------------------------------------------------------------------------
+# Tasks: plain functions (callable without Ray); each writes its own unit and returns a manifest.
+
+def prepare_object_task(settings: Settings, model) -> dict:
+    location = Location(settings.run_dir)
+    if object_done(location, model.obj_id):
+        return {"obj_id": model.obj_id, "skipped": True}
+    canonical = canonical_model(model, settings.deform.topology)
+    return write_canonical(location, canonical.model, canonical.xyz_color, n_variants=settings.run.n_variants,
+                           chunk=settings.run.variant_chunk, report=canonical.report.to_dict())
+
+
+def variant_chunk_task(settings: Settings, obj_id: int, chunk_index: int) -> dict:
+    location = Location(settings.run_dir)
+    if variant_chunk_done(location, obj_id, chunk_index):
+        return {"obj_id": obj_id, "chunk": chunk_index, "skipped": True}
+    stored = StoredObject(location, obj_id)
+    report = dict(location.read_json(object_commit(obj_id))["report"])
+    report["notes"] = tuple(report.get("notes", ()))
+    report["split_threshold"] = float("inf") if report["split_threshold"] is None else report["split_threshold"]
+    canonical = CanonicalModel(model=stored.model, xyz_color=np.array(stored.xyz_color), report=TopologyReport(**report))
+    first = chunk_index * settings.run.variant_chunk
+    indices = range(first, min(first + settings.run.variant_chunk, settings.run.n_variants))
+    variants = [make_variant(canonical, settings.deform, run_seed=settings.seed, variant_index=i) for i in indices]
+    return write_variant_chunk(location, obj_id, chunk_index, np.stack([v.vertices for v in variants]),
+                               [v.stats.to_dict() for v in variants])
+
+
+_WORKER_CACHE: dict = {}
+
+
+def _scene_inputs(settings: Settings):
+    """Targets (from the store) and distractors, loaded once per worker process and run."""
+    key = (settings.run_dir, repr(settings.objects.distractors))
+    if key not in _WORKER_CACHE:
+        location = Location(settings.run_dir)
+        targets = []
+        for obj_id in stored_object_ids(location):
+            stored = StoredObject(location, obj_id)
+            targets.append(TargetSource(canonical=stored.model, n_variants=stored.n_variants,
+                                        variant_vertices=stored.variant_vertices))
+        _WORKER_CACHE.clear()
+        _WORKER_CACHE[key] = (targets, load_distractors(settings.objects.distractors), ShapeCache())
+    return _WORKER_CACHE[key]
+
+
+class InjectedFailure(RuntimeError):
+    """Raised for shards listed in ``debug.fail_shards``."""
+
+
+def shard_task(settings: Settings, shard_id: int) -> dict:
+    """Render one shard (scenes_per_shard scenes x n_views views) and commit it; failures are recorded."""
+    store = RunStore(settings.run_dir)
+    state = store.shard_state(shard_id)
+    if state.state == "committed":
+        return {"shard_id": shard_id, "status": "skipped", "n_frames": state.record["n_frames"]}
+    start = time.perf_counter()
+    try:
+        if shard_id in settings.fail_shards:
+            raise InjectedFailure(f"shard {shard_id} failed on purpose (debug.fail_shards)")
+        targets, distractors, cache = _scene_inputs(settings)
+        camera = settings.camera
+        n_frames = settings.run.scenes_per_shard * camera.n_views
+        writer = ShardWriter(store.location, shard_id, n_frames, camera.height, camera.width,
+                             attrs={"seed": settings.seed}, clevel=settings.storage.clevel)
+        timings: dict = {}
+        for scene_index in range(settings.run.scenes_per_shard):
+            rng = derive_rng(settings.seed, "scene", shard_id, scene_index)
+            for view_index, frame in enumerate(make_scene(targets, distractors, settings.scene, camera, settings.render,
+                                                          rng=rng, shape_cache=cache, timings=timings)):
+                writer.add(frame, scene_index=scene_index, view_index=view_index)
+        timings["total"] = time.perf_counter() - start
+        record = writer.commit(seed=settings.seed, timings=timings, extra={"pid": os.getpid()})
+        return {"shard_id": shard_id, "status": "committed", "n_frames": record["n_frames"],
+                "seconds": timings["total"], "write_seconds": record["timings"]["write"]}
+    except Exception as exc:  # a deterministic failure: record it, let the other shards land
+        store.record_failure(shard_id, f"{type(exc).__name__}: {exc}", traceback.format_exc(), time.perf_counter() - start)
+        return {"shard_id": shard_id, "status": "failed", "error": f"{type(exc).__name__}: {exc}"}
+
+
+# ---------------------------------------------------------------------------------------------
+# Driver
+
+def _start_ray(cluster: ClusterConfig, location: Location):
+    import ray
+
+    if cluster.mode == "ray":
+        if not location.shared:
+            raise JobFailed(f"cluster=ray needs a run_dir every worker can reach (an s3://, gs:// or shared-filesystem "
+                            f"URL); {location.url} is local to this machine. Pass run_dir=s3://... or a path on a "
+                            f"shared filesystem as file:///shared/...")
+        ray.init(address=cluster.address, ignore_reinit_error=True, log_to_driver=False)
+    else:
+        ray.init(num_cpus=cluster.num_cpus, ignore_reinit_error=True, include_dashboard=False, log_to_driver=False,
+                 configure_logging=False)
+    return ray
+
+
+def run_tasks(ray, remote_fn, arg_lists: list[tuple], *, max_in_flight: int, desc: str, unit: str,
+              on_result, heartbeat) -> list:
+    """Submit ``remote_fn(*args)`` for each arg tuple with at most ``max_in_flight`` pending."""
+    results, pending, queue = [], [], list(arg_lists)
+    with tqdm(total=len(queue), desc=desc, unit=unit, dynamic_ncols=True, mininterval=1.0) as bar:
+        while queue or pending:
+            while queue and len(pending) < max_in_flight:
+                pending.append(remote_fn.remote(*queue.pop(0)))
+            done, pending = ray.wait(pending, num_returns=1, timeout=30.0)
+            heartbeat()
+            for ref in done:
+                result = ray.get(ref)
+                results.append(result)
+                on_result(result, bar)
+                bar.update(1)
+    return results
+
+
+def generate(settings: Settings, cluster: ClusterConfig) -> dict:
+    """Run (or resume) a whole generation; returns the summary. Raises JobFailed if any shard failed."""
+    store = RunStore(settings.run_dir)
+    try:
+        manifest = store.create_or_check(settings.identity(), seed=settings.seed,
+                                         plan={"n_shards": settings.run.n_shards},
+                                         package_version=importlib.metadata.version("poseforge"))
+    except RunConfigMismatch as exc:
+        raise JobFailed(str(exc)) from None
+    if manifest["plan"]["n_shards"] != settings.run.n_shards:
+        if settings.run.n_shards < manifest["plan"]["n_shards"]:
+            raise JobFailed(f"run.n_shards={settings.run.n_shards} is smaller than the run's "
+                            f"{manifest['plan']['n_shards']}; shards are only ever added")
+        manifest["plan"]["n_shards"] = settings.run.n_shards
+        store.location.write_json("run.json", manifest)
+    try:
+        lock = store.acquire_lock()
+    except RunLocked as exc:
+        raise JobFailed(str(exc)) from None
+    last_beat = [time.time()]
+
+    def heartbeat():
+        if time.time() - last_beat[0] > 30:
+            store.heartbeat(lock)
+            last_beat[0] = time.time()
+
+    ray = _start_ray(cluster, store.location)
+    try:
+        cpus = int(ray.cluster_resources().get("CPU", 1))
+        in_flight = cluster.max_in_flight or 2 * cpus
+        loaded = load_targets(settings.objects)
+        if loaded.rejected:
+            raise JobFailed("object files rejected: " + "; ".join(f"{p}: {r}" for p, r in loaded.rejected))
+        prepare = ray.remote(max_retries=cluster.max_retries)(prepare_object_task)
+        variants = ray.remote(max_retries=cluster.max_retries)(variant_chunk_task)
+        shards = ray.remote(max_retries=cluster.max_retries)(shard_task)
+        settings_ref = ray.put(settings)
+        todo = [(settings_ref, m) for m in loaded.models if not object_done(store.location, m.obj_id)]
+        run_tasks(ray, prepare, todo, max_in_flight=in_flight, desc="objects", unit="obj",
+                  on_result=lambda r, bar: None, heartbeat=heartbeat)
+        n_chunks = -(-settings.run.n_variants // settings.run.variant_chunk)
+        todo = [(settings_ref, m.obj_id, c) for m in loaded.models for c in range(n_chunks)
+                if not variant_chunk_done(store.location, m.obj_id, c)]
+        run_tasks(ray, variants, todo, max_in_flight=in_flight, desc="variants", unit="chunk",
+                  on_result=lambda r, bar: None, heartbeat=heartbeat)
+        states = store.shard_states()
+        todo = [(settings_ref, s.shard_id) for s in states if s.state != "committed"]
+        skipped = len(states) - len(todo)
+        counters = {"frames": 0, "failed": 0, "start": time.perf_counter()}
+
+        def on_shard(result, bar):
+            if result["status"] == "failed":
+                counters["failed"] += 1
+                tqdm.write(f"shard {result['shard_id']} failed: {result['error']}")
+            else:
+                counters["frames"] += result["n_frames"]
+            rate = counters["frames"] / max(time.perf_counter() - counters["start"], 1e-9)
+            bar.set_postfix(failed=counters["failed"], frames_per_s=f"{rate:.2f}")
+
+        results = run_tasks(ray, shards, todo, max_in_flight=in_flight, desc="shards", unit="shard",
+                            on_result=on_shard, heartbeat=heartbeat)
+    finally:
+        ray.shutdown()
+        store.release_lock(lock)
+    status = store.status()
+    summary = {**status, "skipped_committed": skipped, "ran": len(results),
+               "frames_this_run": counters["frames"], "seconds": time.perf_counter() - counters["start"]}
+    return summary
+
+
+@hydra.main(config_path=CONF_DIR, config_name="generate", version_base="1.3")
+@entry_point
+def main(cfg: DictConfig) -> None:
+    settings, cluster = settings_from(cfg)
+    if HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN:
+        point = HydraConfig.get().job.override_dirname or f"point{HydraConfig.get().job.num}"
+        settings = dataclasses.replace(settings, run_dir=f"{settings.run_dir.rstrip('/')}/{point}")
+    summary = generate(settings, cluster)
+    print(f"run {summary['run']}: {summary['committed']}/{summary['shards']} shards committed "
+          f"({summary['skipped_committed']} already were), {summary['frames']} frames, "
+          f"{summary['bytes'] / 1e6:.1f} MB; this run: {summary['frames_this_run']} frames in {summary['seconds']:.1f} s")
+    if summary["failed"]:
+        lines = "\n".join(f"  shard {k}: {v}" for k, v in sorted(summary["failed"].items()))
+        raise JobFailed(f"{len(summary['failed'])} shard(s) failed (recorded in the run store; re-run the same "
+                        f"command to retry them):\n{lines}")
+
+
+if __name__ == "__main__":
+    main()

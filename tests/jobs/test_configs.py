@@ -1,0 +1,47 @@
+"""Every option of every config group composes and validates in the main job's schema."""
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+from jobs.common import CONF_DIR
+
+GENERATE_GROUPS = ["objects", "deform", "scene", "camera", "render", "storage", "cluster"]
+REQUIRED = {"objects/files": ["objects.glob=x/*.ply"], "objects/bop": ["objects.models_dir=x/models"]}
+
+
+def options(group: str) -> list[str]:
+    return sorted(p.stem for p in (Path(CONF_DIR) / group).glob("*.yaml"))
+
+
+@pytest.mark.parametrize("group,option", [(g, o) for g in GENERATE_GROUPS for o in options(g)])
+def test_generate_composes_every_option(group, option):
+    from jobs.generate import settings_from
+
+    overrides = [f"{group}={option}", *REQUIRED.get(f"{group}/{option}", [])]
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose(config_name="generate", overrides=overrides)
+    settings, cluster = settings_from(cfg)
+    assert settings.identity()["seed"] == 0
+
+
+def test_generate_keys_users_type_stay_stable():
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose(config_name="generate", overrides=[
+            "run_dir=/tmp/x", "seed=5", "run.n_shards=3", "run.scenes_per_shard=2", "camera.n_views=4",
+            "camera.width=320", "camera.height=240"])
+    assert (cfg.run.n_shards, cfg.camera.n_views, cfg.camera.width) == (3, 4, 320)
+
+
+@pytest.mark.parametrize("config_name", sorted(p.stem for p in Path(CONF_DIR).glob("*.yaml") if p.stem != "hydra_quiet"))
+def test_every_primary_config_composes(config_name):
+    import importlib
+    for module in ("jobs.objects", "jobs.generate", "jobs.preview", "jobs.deform", "jobs.export_bop", "jobs.train",
+                   "jobs.fixtures"):
+        try:
+            importlib.import_module(module)
+        except ModuleNotFoundError:
+            pass
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose(config_name=config_name)
+    assert cfg is not None

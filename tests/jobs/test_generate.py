@@ -1,0 +1,147 @@
+"""End to end through forge-generate on local Ray: resume, faults, drift, locks, task without Ray."""
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zarr
+
+from storage import schema
+
+pytestmark = pytest.mark.slow
+
+SMALL = ["camera=small", "render=fast", "scene.n_targets=2", "scene.n_distractors=1",
+         "objects.names=[pringles,teabox]", "objects.distractors.n_random_urdfs=2", "objects.target_vertices=800",
+         "run.n_shards=2", "run.scenes_per_shard=2", "run.n_variants=2", "run.variant_chunk=1",
+         "cluster.num_cpus=2", "seed=3"]
+
+
+def forge(run_dir, *extra, check=None, wait=True):
+    cmd = [sys.executable, "-m", "jobs.generate", f"run_dir={run_dir}", *SMALL, *extra]
+    if not wait:
+        return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    if check is not None:
+        assert result.returncode == check, result.stdout + result.stderr
+    return result
+
+
+def checksums(run_dir: Path) -> dict:
+    out = {}
+    for commit in sorted((run_dir / "shards").glob("*.commit.json")):
+        out[commit.name] = json.loads(commit.read_text())["checksums"]
+    return out
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("reference") / "run"
+    result = forge(run_dir, check=0)
+    return run_dir, result
+
+
+def test_end_to_end_reads_back_with_plain_zarr(reference):
+    run_dir, result = reference
+    assert "2/2 shards committed" in result.stdout
+    group = zarr.open_group(str(run_dir / schema.shard_group(0)), mode="r")
+    assert group.attrs["format_version"] == schema.FORMAT_VERSION
+    assert group["rgb"].shape == (6, 120, 160, 3) and group["rgb"].chunks == (1, 120, 160, 3)
+    depth = group["depth"][...]
+    assert depth.dtype == np.uint16 and (depth > 0).mean() > 0.5
+    instance = group["instance"][...]
+    frames = group["instances/frame"][...]
+    targets = group["instances/is_target"][...]
+    assert set(np.unique(frames)) == set(range(6))
+    assert targets.sum() >= 6  # two targets per scene, every frame lists them
+    assert instance.max() >= 1
+    objects = zarr.open_group(str(run_dir / schema.object_group(4)), mode="r")
+    assert objects["variants"].shape[0] == 2 and objects["variants"].shape[1:] == objects["vertices"].shape
+
+
+def test_interrupted_run_resumes_to_the_same_bytes(reference, tmp_path):
+    ref_dir, _ = reference
+    run_dir = tmp_path / "run"
+    driver = forge(run_dir, "cluster.num_cpus=1", wait=False)
+    deadline = time.time() + 300
+    while time.time() < deadline and not list((run_dir / "shards").glob("*.commit.json")):
+        time.sleep(0.2)
+    assert list((run_dir / "shards").glob("*.commit.json")), "no shard committed in time"
+    driver.send_signal(signal.SIGKILL)
+    driver.wait()
+    partial = checksums(run_dir)
+    assert len(partial) == 1
+    result = forge(run_dir, check=0)
+    assert "(1 already were)" in result.stdout
+    assert checksums(run_dir) == checksums(ref_dir)
+
+
+def test_failed_shard_is_recorded_and_only_it_is_retried(reference, tmp_path):
+    ref_dir, _ = reference
+    run_dir = tmp_path / "run"
+    result = forge(run_dir, "debug.fail_shards=[1]", check=1)
+    assert "shard 1" in result.stderr and "failed on purpose" in result.stderr
+    failure = json.loads((run_dir / schema.shard_failure(1)).read_text())
+    assert "InjectedFailure" in failure["error"] and "Traceback" in failure["traceback"]
+    first = (run_dir / schema.shard_commit(0)).read_text()
+    status = subprocess.run([sys.executable, "-m", "jobs.status", str(run_dir)], capture_output=True, text=True)
+    assert status.returncode == 1 and "failed shard 1: InjectedFailure" in status.stdout
+    result = forge(run_dir, check=0)
+    assert "(1 already were)" in result.stdout
+    assert (run_dir / schema.shard_commit(0)).read_text() == first  # shard 0 untouched
+    assert not (run_dir / schema.shard_failure(1)).exists()
+    assert checksums(run_dir) == checksums(ref_dir)
+
+
+def test_config_drift_is_refused_with_the_keys(reference):
+    run_dir, _ = reference
+    result = forge(run_dir, "scene.n_distractors=0", check=1)
+    assert "scene.n_distractors: 1 -> 0" in result.stderr
+
+
+def test_bad_value_stops_before_any_work(tmp_path):
+    result = forge(tmp_path / "run", "scene.n_targets=0", check=2)
+    assert "scene.n_targets" in result.stderr
+    assert not (tmp_path / "run").exists()
+
+
+def test_second_driver_is_refused(reference):
+    run_dir, _ = reference
+    lock = {"host": __import__("socket").gethostname(), "pid": None, "started": time.time(), "heartbeat": time.time()}
+    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        lock["pid"] = holder.pid
+        (run_dir / schema.LOCK).write_text(json.dumps(lock))
+        result = forge(run_dir, check=1)
+        assert "second driver is refused" in result.stderr
+    finally:
+        holder.kill()
+        holder.wait()
+        (run_dir / schema.LOCK).unlink(missing_ok=True)
+
+
+def test_task_without_ray_writes_the_same_shard(reference, tmp_path):
+    from hydra import compose, initialize_config_dir
+
+    from jobs import generate as gen
+    from jobs.common import CONF_DIR
+
+    ref_dir, _ = reference
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose(config_name="generate", overrides=[f"run_dir={tmp_path / 'run'}", *SMALL])
+    settings, _ = gen.settings_from(cfg)
+    store = gen.RunStore(settings.run_dir)
+    store.create_or_check(settings.identity(), seed=settings.seed, plan={"n_shards": 2}, package_version="test")
+    for model in gen.load_targets(settings.objects).models:
+        gen.prepare_object_task(settings, model)
+        for chunk in range(2):
+            gen.variant_chunk_task(settings, model.obj_id, chunk)
+    gen._WORKER_CACHE.clear()
+    manifest = gen.shard_task(settings, 1)
+    assert manifest["status"] == "committed", manifest
+    ours = json.loads((tmp_path / "run" / schema.shard_commit(1)).read_text())["checksums"]
+    theirs = json.loads((ref_dir / schema.shard_commit(1)).read_text())["checksums"]
+    assert ours == theirs
