@@ -328,10 +328,37 @@ def generate(settings: Settings, cluster: ClusterConfig) -> dict:
     finally:
         ray.shutdown()
         store.release_lock(lock)
+    write_contact_sheet(store)
     status = store.status()
     summary = {**status, "skipped_committed": skipped, "ran": len(results),
                "frames_this_run": counters["frames"], "seconds": time.perf_counter() - counters["start"]}
     return summary
+
+
+def write_contact_sheet(store: RunStore, max_shards: int = 8) -> None:
+    """``RUN/contact_sheet.png``: the first view of up to ``max_shards`` committed shards (rgb | instances | xyz)."""
+    import cv2
+
+    from factory.preview import colorize_instances, contact_sheet
+    from storage.images import encode_image
+    from storage.shards import ShardReader
+
+    tiles, labels = [], []
+    for shard_id in store.committed_shards()[:max_shards]:
+        frame = ShardReader(store.location, shard_id).frame(0)
+        xyz = frame.xyz
+        valid = np.isin(frame.instance, [g.instance_id for g in frame.instances if g.is_target])
+        lo = xyz[valid].min(0) if valid.any() else np.zeros(3)
+        hi = xyz[valid].max(0) if valid.any() else np.ones(3)
+        xyz_img = np.where(valid[..., None], (xyz - lo) / np.maximum(hi - lo, 1e-9) * 255, 0).astype(np.uint8)
+        height = 160
+        width = int(round(height * frame.rgb.shape[1] / frame.rgb.shape[0]))
+        for image, label in ((frame.rgb, f"shard {shard_id} rgb"), (colorize_instances(frame.instance), "instances"),
+                             (xyz_img, "xyz")):
+            tiles.append(cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA))
+            labels.append(label)
+    if tiles:
+        store.location.write_bytes("contact_sheet.png", encode_image(contact_sheet(tiles, labels, columns=3), ".png"))
 
 
 @hydra.main(config_path=CONF_DIR, config_name="generate", version_base="1.3")
@@ -345,6 +372,8 @@ def main(cfg: DictConfig) -> None:
     print(f"run {summary['run']}: {summary['committed']}/{summary['shards']} shards committed "
           f"({summary['skipped_committed']} already were), {summary['frames']} frames, "
           f"{summary['bytes'] / 1e6:.1f} MB; this run: {summary['frames_this_run']} frames in {summary['seconds']:.1f} s")
+    print(f"data: {settings.run_dir}/shards  contact sheet: {settings.run_dir}/contact_sheet.png  "
+          f"status: forge-status {settings.run_dir}")
     if summary["failed"]:
         lines = "\n".join(f"  shard {k}: {v}" for k, v in sorted(summary["failed"].items()))
         raise JobFailed(f"{len(summary['failed'])} shard(s) failed (recorded in the run store; re-run the same "
