@@ -220,3 +220,20 @@ def rotation_error(R: np.ndarray) -> float:
     if np.linalg.det(R) < 0:
         return float("inf")
     return float(np.abs(R.T @ R - np.eye(3)).max())
+
+
+def canonical_coordinates(scene: RayScene, canonical_vertices: np.ndarray, faces: np.ndarray, K: np.ndarray,
+                          R: np.ndarray, t: np.ndarray, ys: np.ndarray, xs: np.ndarray) -> np.ndarray:
+    """(N, 3) canonical-model coordinates (mm) of the surface seen at pixels (ys, xs), NaN on a miss.
+
+    ``scene`` holds the posed object's own mesh (a deformed variant, model-frame mm) with
+    ``faces``; ``canonical_vertices`` (V, 3) mm are the undeformed model's vertices of the same
+    topology, so a hit's triangle and barycentrics locate the same material point on both.
+    """
+    origins, dirs = model_rays(K, R, t, ys, xs)
+    hits = scene.first_hits(origins, dirs)
+    out = np.full((len(ys), 3), np.nan)
+    ok = hits.hit
+    corners = np.asarray(canonical_vertices, np.float64)[np.asarray(faces)[hits.prim[ok]]]
+    out[ok] = np.einsum("nk,nkc->nc", hits.barycentric()[ok].astype(np.float64), corners)
+    return out

@@ -118,7 +118,7 @@ def export(run_dir: str, out_dir: str, config: BopExportConfig, cluster: ExportC
         plan = plan_export(store, root, config)
         try:
             prepare_dataset(store, root, config, plan)
-        except ValueError as exc:
+        except (ValueError, FileNotFoundError) as exc:  # another run's dataset; a variant not committed
             raise JobFailed(str(exc)) from None
         dataset_name = config.dataset_name or root.resolve().name
         date = utc_date(manifest.get("created", ""))

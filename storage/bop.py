@@ -58,6 +58,7 @@ MAX_VARIANT_ID = 998  # 1000 * b + 998 + 1 stays below 1000 * (b + 1) + 1, the f
 XYZ_LEVELS = 65534  # encoded value = 1 + round(XYZ_LEVELS * normalised), 0 = no value
 DEPTH_SCALE = schema.DEPTH_SCALE_MM
 VISIB_FRACT_IGNORE = 0.1  # bop_toolkit's calc_gt_coco: ignore instances less visible than this
+READ_BLOCK = 8  # frames decoded per zarr call while exporting
 
 SCENE_RE = re.compile(r"^\d{6}$")
 PARTIAL_DIR = ".partial"
@@ -172,14 +173,25 @@ def gt_info_record(gt: InstanceGT) -> dict:
 
 
 def mask_rle(mask: np.ndarray) -> dict:
-    """Uncompressed COCO RLE of a (H, W) bool mask, column-major, as bop_toolkit's ``binary_mask_to_rle``."""
-    flat = mask.ravel(order="F")
-    counts = [0] if flat.size and flat[0] else []
-    if flat.size:
-        changes = np.flatnonzero(flat[1:] != flat[:-1]) + 1
-        edges = np.concatenate([[0], changes, [flat.size]])
-        counts += np.diff(edges).tolist()
-    return {"counts": counts, "size": [int(mask.shape[0]), int(mask.shape[1])]}
+    """Uncompressed COCO RLE of a (H, W) bool mask, column-major, as bop_toolkit's ``binary_mask_to_rle``
+    (counts alternate zeros and ones, starting with zeros). Only the columns holding the mask are scanned."""
+    height, width = mask.shape
+    size = [int(height), int(width)]
+    cols = np.flatnonzero(mask.any(axis=0))
+    if len(cols) == 0:
+        return {"counts": [height * width] if mask.size else [], "size": size}
+    x0, x1 = int(cols[0]), int(cols[-1])
+    flat = mask[:, x0:x1 + 1].ravel(order="F")
+    edges = np.concatenate([[0], np.flatnonzero(flat[1:] != flat[:-1]) + 1, [flat.size]])
+    counts = np.diff(edges)
+    if flat[0]:
+        counts = np.concatenate([[0], counts])
+    counts[0] += x0 * height
+    if not flat[-1]:
+        counts[-1] += (width - 1 - x1) * height
+    else:
+        counts = np.concatenate([counts, [(width - 1 - x1) * height]]) if x1 < width - 1 else counts
+    return {"counts": counts.tolist(), "size": size}
 
 
 def rle_mask(rle: dict) -> np.ndarray:
@@ -198,6 +210,51 @@ def coco_bbox(mask: np.ndarray) -> List[int]:
     """COCO ``[x, y, w, h]`` of a mask, with COCO's ``w = x_max - x_min + 1`` (bop_toolkit's pycoco_utils)."""
     rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
     return [int(cols[0]), int(rows[0]), int(cols[-1] - cols[0] + 1), int(rows[-1] - rows[0] + 1)]
+
+
+MASK_PNG_PARAMS = None  # set on first use (cv2 constants): zlib level 1, no row filter
+
+
+def mask_png(mask: np.ndarray) -> bytes:
+    """PNG bytes of a (H, W) bool mask as 0/255 uint8. Masks are mostly zeros: without row
+    filters zlib level 1 encodes them ~40% faster than OpenCV's default, a few hundred bytes larger."""
+    import cv2
+
+    global MASK_PNG_PARAMS
+    if MASK_PNG_PARAMS is None:
+        MASK_PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
+    ok, buffer = cv2.imencode(".png", mask.view(np.uint8) * np.uint8(255), MASK_PNG_PARAMS)
+    if not ok:
+        raise ValueError(f"OpenCV could not encode a mask of shape {mask.shape}")
+    return buffer.tobytes()
+
+
+def instance_masks(amodal_bits: np.ndarray, visib_bits: np.ndarray, gt: InstanceGT, depth: np.ndarray
+                   ) -> Tuple[np.ndarray, np.ndarray]:
+    """(full silhouette, visible mask), (H, W) bool, of instance ``gt`` from a frame's bit planes.
+
+    Only the window of the stored bbox_obj (cut to the image) is unpacked; the stored counts
+    confirm that window holds every pixel (px_count_valid: silhouette pixels with depth;
+    px_count_visib), else the whole plane is read.
+    """
+    height, width = amodal_bits.shape
+    full, seen = np.zeros((height, width), bool), np.zeros((height, width), bool)
+    x, y, w, h = _clip(gt.bbox_obj, width, height)
+    if w >= 0:
+        window = (slice(y, y + h + 1), slice(x, x + w + 1))
+        full[window] = bit_plane(amodal_bits[window], gt.instance_id)
+        seen[window] = bit_plane(visib_bits[window], gt.instance_id)
+        if int((full[window] & (depth[window] > 0)).sum()) == gt.px_count_valid and int(seen[window].sum()) == gt.px_count_visib:
+            return full, seen
+    elif gt.px_count_valid == 0 and gt.px_count_visib == 0:
+        return full, seen
+    return bit_plane(amodal_bits, gt.instance_id), bit_plane(visib_bits, gt.instance_id)
+
+
+def _clip(bbox, width: int, height: int) -> Tuple[int, int, int, int]:
+    from factory.bop_checks import clip_bbox
+
+    return clip_bbox(bbox, width, height)
 
 
 def encode_xyz(xyz_m: np.ndarray, owner: np.ndarray, lo_mm: np.ndarray, size_mm: np.ndarray) -> np.ndarray:
@@ -404,14 +461,19 @@ def export_shard(root: Path, reader, config: BopExportConfig, *, dataset_name: s
     scene_camera, scene_gt, scene_gt_info = {}, {}, {}
     coco_images, coco_annotations, used = [], [], set()
     n_gt = 0
+    block: Dict[str, np.ndarray] = {}
     for im_id in range(len(reader)):
-        rgb = arrays["rgb"][im_id]
+        if im_id % READ_BLOCK == 0:  # one zarr call per array for several frames: less overhead per chunk
+            block = {name: array[im_id:im_id + READ_BLOCK] for name, array in arrays.items()}
+        frame_arrays = {name: values[im_id % READ_BLOCK] for name, values in block.items()}
+        rgb = frame_arrays["rgb"]
         height, width = rgb.shape[:2]
         (work / rgb_name(im_id, ext)).write_bytes(encode_image(rgb, f".{ext}", jpeg_quality=config.jpeg_quality))
-        (work / depth_name(im_id)).write_bytes(encode_image(arrays["depth"][im_id], ".png"))
-        amodal, visib = arrays["amodal_bits"][im_id], arrays["visib_bits"][im_id]
+        depth = frame_arrays["depth"]
+        (work / depth_name(im_id)).write_bytes(encode_image(depth, ".png"))
+        amodal, visib = frame_arrays["amodal_bits"], frame_arrays["visib_bits"]
         if config.xyz:
-            instance, xyz = arrays["instance"][im_id], arrays["xyz"][im_id]
+            instance, xyz = frame_arrays["instance"], frame_arrays["xyz"]
         gts = frame_targets(reader.instance_gts(im_id))
         if len(gts) > MAX_INSTANCES:
             raise ValueError(f"shard {shard_id} frame {im_id}: {len(gts)} targets exceed {MAX_INSTANCES}")
@@ -422,9 +484,9 @@ def export_shard(root: Path, reader, config: BopExportConfig, *, dataset_name: s
             bop_id = bop_obj_id(g.obj_id, g.variant_id)
             used.add(bop_id)
             records.append(gt_record(bop_id, g.T_m2c))
-            full, seen = bit_plane(amodal, g.instance_id), bit_plane(visib, g.instance_id)
-            (work / mask_name("mask", im_id, gt_id)).write_bytes(encode_image(full.view(np.uint8) * np.uint8(255), ".png"))
-            (work / mask_name("mask_visib", im_id, gt_id)).write_bytes(encode_image(seen.view(np.uint8) * np.uint8(255), ".png"))
+            full, seen = instance_masks(amodal, visib, g, depth)
+            (work / mask_name("mask", im_id, gt_id)).write_bytes(mask_png(full))
+            (work / mask_name("mask_visib", im_id, gt_id)).write_bytes(mask_png(seen))
             x, y, w, h = g.bbox_visib
             if config.xyz and w >= 0:
                 norm = normalisation[g.obj_id]
@@ -854,9 +916,10 @@ class BopDataset:
                 xyz[window][has] = values[has]
                 instance[window][has] = g.instance_id
                 owned[window] |= has
-        for g in gts:  # pixels no xyz map claims: the first gt whose visible mask holds them
-            free = bit_plane(visib, g.instance_id) & ~owned & (instance == 0)
-            instance[free] = g.instance_id
+        if not owned.any():  # no xyz maps say which surface is seen: the first gt whose visible mask holds it
+            for g in gts:
+                free = bit_plane(visib, g.instance_id) & (instance == 0)
+                instance[free] = g.instance_id
         return Frame(rgb=rgb, depth=depth, instance=instance, xyz=xyz, amodal_bits=amodal, visib_bits=visib,
                      K=K, T_w2c=T_w2c, instances=gts)
 
@@ -926,6 +989,7 @@ class CheckLimits:
     points_outside: float = 0.01  # fraction of in-image model points allowed beyond the tolerance
     silhouette_mismatch: float = 0.02  # (extra + missing pixels beyond a 1-px band) / mask area
     depth_median_mm: float = 1.0  # median |depth - model surface| at visible pixels
+    xyz_median_mm: float = 0.5  # median |decoded xyz - canonical coordinates of the surface seen|
     visib_hit_fraction: float = 0.95  # visible pixels whose ray must hit the model
     min_pixels: int = 20  # geometry checks skip gts with fewer visible pixels
     visib_fract_abs: float = 1e-6
@@ -1001,7 +1065,10 @@ class _Checker:
         self.geometry, self.every, self.max_violations = geometry, every, max_violations
         self.report = CheckReport(str(root), split)
         self.models: Dict[int, Tuple[np.ndarray, Any]] = {}  # bop id -> (points mm, RayScene) or absent
+        self.meshes: Dict[int, Tuple[np.ndarray, np.ndarray]] = {}  # bop id -> (vertices mm, faces)
         self.model_ids: set = set()
+        self.bases: Dict[int, int] = {}  # bop id -> base obj id (variants.json)
+        self.normalisation: Dict[int, dict] = {}
 
     def fail(self, where: str, path, check: str, message: str) -> None:
         rel = str(path.relative_to(self.root)) if isinstance(path, Path) and path.is_relative_to(self.root) else str(path)
@@ -1108,6 +1175,7 @@ class _Checker:
             if self.geometry:
                 step = max(1, len(vertices) // 4000)
                 self.models[obj_id] = (vertices[::step], RayScene([(vertices, faces)]))
+                self.meshes[obj_id] = (vertices, faces)
         self.check_variants()
 
     def check_ply_header(self, where: str, ply: Path) -> Optional[int]:
@@ -1155,6 +1223,9 @@ class _Checker:
             return
         norm_path = self.root / XYZ_NORMALISATION
         norm = self.load_json("models", norm_path) if norm_path.is_file() else None
+        if isinstance(norm, dict):
+            self.normalisation = {int(k): v for k, v in norm.items() if k.isdigit() and isinstance(v, dict)
+                                  and _numbers(v.get("min"), 3) and _numbers(v.get("size"), 3)}
         for key, entry in variants.items():
             where = f"model {key}"
             if not (isinstance(entry, dict) and _is_int(entry.get("base_obj_id")) and _is_int(entry.get("variant_id"))):
@@ -1168,6 +1239,8 @@ class _Checker:
                                                f"{entry['variant_id']}) under the 1000 * base + variant + 1 scheme")
             if entry["base_obj_id"] not in self.model_ids:
                 self.fail(where, path, "layout", f"base object {entry['base_obj_id']} has no model")
+            else:
+                self.bases[int(key)] = int(entry["base_obj_id"])
             if norm is not None and str(entry["base_obj_id"]) not in norm:
                 self.fail(where, norm_path, "json", f"no normalisation for base object {entry['base_obj_id']}")
 
@@ -1366,6 +1439,7 @@ class _Checker:
                       f"the model of obj {gt['obj_id']} rendered at this pose differs from "
                       f"{mask_name('mask', im_id, gt_id)} beyond a 1-px band: {agree.extra} extra, {agree.missing} "
                       f"missing pixels of {agree.area} ({100 * agree.fraction:.1f}%)")
+        self.check_xyz_geometry(where, folder, im_id, gt_id, gt["obj_id"], info, K, R, t)
         if depth is None:
             return
         result = bop_checks.depth_agreement(scene, K, R, t, seen, depth.astype(np.float64) * depth_scale)
@@ -1379,6 +1453,45 @@ class _Checker:
                       f"median |depth - model surface| {result.median_abs_mm:.2f} mm at the {result.n_compared} visible "
                       f"pixels of gt {gt_id} (limit {lim.depth_median_mm} mm); depth x depth_scale is "
                       f"{result.ratio:.3f} x the model's depth" + (f": wrong units? {hint}" if hint else ""))
+
+    def check_xyz_geometry(self, where, folder, im_id, gt_id, obj_id, info, K, R, t) -> None:
+        """The decoded xyz map against the canonical coordinates the posed model (its own, possibly
+        deformed mesh) shows at each pixel: median difference under ``xyz_median_mm``."""
+        from factory import bop_checks
+
+        path = folder / mask_name("xyz", im_id, gt_id)
+        base = self.bases.get(obj_id)
+        if not path.is_file() or base is None or base not in self.normalisation or base not in self.meshes \
+                or info is None or not _ints(info.get("bbox_visib"), 4) or info["bbox_visib"][2] < 0:
+            return
+        vertices, faces = self.meshes[obj_id]
+        canonical, canonical_faces = self.meshes[base]
+        if canonical.shape != vertices.shape or not np.array_equal(canonical_faces, faces):
+            self.fail(where, self.root / MODELS_DIR / f"obj_{obj_id:06d}.ply", "model",
+                      f"obj {obj_id} is a variant of {base} (variants.json) but its mesh has another topology")
+            return
+        try:
+            coded = decode_image(path.read_bytes(), str(path))
+        except ValueError:
+            return
+        x, y, w, h = info["bbox_visib"]
+        if coded.shape[:2] != (h + 1, w + 1) or coded.ndim != 3:
+            return
+        norm = self.normalisation[base]
+        values, has = decode_xyz(coded, np.asarray(norm["min"], np.float64), np.asarray(norm["size"], np.float64))
+        ys, xs = np.nonzero(has)
+        if len(ys) < self.limits.min_pixels:
+            return
+        expected = bop_checks.canonical_coordinates(self.models[obj_id][1], canonical, faces, K, R, t, ys + y, xs + x)
+        hit = np.isfinite(expected).all(axis=1)
+        if hit.sum() < self.limits.visib_hit_fraction * len(ys):
+            self.fail(where, path, "xyz", f"only {int(hit.sum())} of {len(ys)} pixels with coordinates see the model of "
+                                          f"obj {obj_id} at this pose")
+            return
+        error = np.linalg.norm(values[ys[hit], xs[hit]].astype(np.float64) * 1000.0 - expected[hit], axis=1)
+        if np.median(error) > self.limits.xyz_median_mm:
+            self.fail(where, path, "xyz", f"median |xyz - canonical coordinates of the surface seen| {np.median(error):.2f} "
+                                          f"mm over {int(hit.sum())} pixels (limit {self.limits.xyz_median_mm} mm)")
 
     def check_info(self, where, info_path, folder, im_id, gt_id, info, full, seen, depth, shape) -> None:
         if not isinstance(info, dict):

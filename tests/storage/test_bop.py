@@ -1,4 +1,5 @@
 """BOP writer pieces, the reader and the checker, on a small rendered run (2 shards x 3 frames)."""
+import itertools
 import json
 import pickle
 import shutil
@@ -85,8 +86,16 @@ def test_rle_follows_coco_column_major_counts():
     starts_on = np.array([[1, 0], [0, 0]], bool)
     assert bop.mask_rle(starts_on)["counts"] == [0, 1, 3]
     rng = np.random.default_rng(0)
-    for _ in range(5):
-        m = rng.random((13, 17)) < 0.4
+    for trial in range(300):
+        h, w = rng.integers(1, 9, size=2)
+        m = rng.random((h, w)) < rng.random()
+        if trial % 3 == 0:  # mostly empty masks with one block, as instance masks are
+            m[:] = False
+            y, x = rng.integers(0, h), rng.integers(0, w)
+            m[y:y + rng.integers(1, 4), x:x + rng.integers(1, 4)] = rng.random() < 0.8
+        runs = [len(list(group)) for _, group in itertools.groupby(m.ravel(order="F").tolist())]
+        expected = ([0] if m.ravel(order="F")[0] else []) + runs
+        assert bop.mask_rle(m) == {"counts": expected, "size": [int(h), int(w)]}
         assert np.array_equal(bop.rle_mask(bop.mask_rle(m)), m)
     assert bop.coco_bbox(mask) == [0, 0, 3, 2]  # COCO's width counts pixels: x_max - x_min + 1
 
@@ -355,4 +364,30 @@ def test_deformed_instances_use_the_deformed_mesh(exported, tmp_path):
     report = bop.check_bop(root)
     flagged = {v.where for v in report.violations if v.check in ("geometry", "depth")}
     assert flagged == {"scene 000000 image 000000 gt 1", "scene 000000 image 000001 gt 1"}, \
+        "\n".join(map(str, report.violations))
+
+
+def test_xyz_of_a_deformed_instance_is_canonical_and_checked(exported, tmp_path):
+    """The xyz map of a bent instance holds canonical coordinates, which differ from the bent surface's
+    own (model-frame) points; writing the latter instead is flagged by the checker."""
+    root = copy_of(exported, tmp_path)
+    scene = root / "train_pbr/000000"
+    data = bop.open_bop(root)
+    frame, gt = data.frame(0), data.instances(0)[1]
+    assert (gt.obj_id, gt.variant_id) == (DEFORMED, 0)
+    owned = frame.instance == gt.instance_id
+    ys, xs = np.nonzero(owned)
+    rays = np.stack([xs, ys, np.ones_like(xs)], axis=1) @ np.linalg.inv(frame.K).T
+    camera_points = rays * frame.depth[ys, xs, None]
+    own_points = (camera_points - gt.T_m2c[:3, 3]) @ gt.T_m2c[:3, :3]  # points of the bent mesh, its own frame
+    assert np.median(np.linalg.norm(own_points - frame.xyz[ys, xs], axis=1)) > 0.005
+    x, y, w, h = gt.bbox_visib
+    norm = data.normalisation[DEFORMED]
+    wrong = np.zeros((h + 1, w + 1, 3))
+    wrong[ys - y, xs - x] = own_points
+    window = owned[y:y + h + 1, x:x + w + 1]
+    coded = bop.encode_xyz(wrong, window, np.asarray(norm["min"]), np.asarray(norm["size"]))
+    (scene / "xyz/000000_000001.png").write_bytes(encode_image(coded, ".png"))
+    report = bop.check_bop(root)
+    assert [(v.where, v.check) for v in report.violations] == [("scene 000000 image 000000 gt 1", "xyz")], \
         "\n".join(map(str, report.violations))
