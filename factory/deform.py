@@ -13,8 +13,15 @@ axis through the bbox centre; the joint frame at the *middle* of the chain is he
 (position and orientation), so both halves bend away from it and a variant stays about the
 canonical origin. Angles are radians inside, degrees only in configs.
 
+Bend axes: deflection axis "x" turns the chain towards the first bbox axis after the chain
+axis (cyclically: chain z -> x, chain x -> y, chain y -> z), axis "y" towards the second. The
+end-to-end turn of a two-axis chain is |(sum b_x, sum b_y)|.
+
 Pure computation: no file I/O; randomness only from the ``rng`` arguments (``make_variant``
-derives them from the run seed).
+derives them from the run seed and the unit ids, never from order or worker). Results are
+bit-identical for the same inputs on the same software stack and CPU instruction set (all
+reductions run in a fixed order, single-threaded; numpy's SIMD builds of sin/cos/exp could
+differ in the last bit between CPU families).
 """
 import dataclasses
 import math
