@@ -34,11 +34,11 @@ from scipy.integrate import cumulative_trapezoid
 from scipy.ndimage import gaussian_filter1d
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-from scipy.spatial import ConvexHull, QhullError, cKDTree
+from scipy.spatial import cKDTree
 
 from factory.config import require, require_choice, require_range
 from factory.noise import distorted_noise, permutation_table
-from factory.objects.model import ModelInfo, ObjectModel
+from factory.objects.model import ObjectModel
 from factory.raycast import RayScene
 from factory.rng import derive_rng
 
@@ -280,8 +280,6 @@ class CanonicalModel:
 
     def __post_init__(self):
         self.xyz_color.setflags(write=False)
-        if "info" not in self.model.__dict__:
-            _with_info(self.model)
 
     @property
     def obj_id(self) -> int:
@@ -633,43 +631,6 @@ def _loop_positions(vertices, faces, edges, face_edge):
     return np.concatenate([even, odd])
 
 
-def fast_diameter(vertices: np.ndarray) -> float:
-    """Largest vertex-to-vertex distance, exact (same value as ``factory.objects.model.diameter``),
-    but pruned: a pair can only beat the lower bound D0 from a farthest-point walk if both of its
-    points lie at least ``D0 - r_max`` from the bbox centre, so only those are compared."""
-    points = np.asarray(vertices, dtype=np.float64)
-    try:
-        points = points[ConvexHull(points).vertices]
-    except (QhullError, ValueError):
-        pass
-    if len(points) < 2:
-        return 0.0
-    a = points[0]
-    best = 0.0
-    for _ in range(4):
-        dist = np.linalg.norm(points - a, axis=1)
-        far = int(np.argmax(dist))
-        best = max(best, float(dist[far]))
-        a = points[far]
-    centre = (points.min(0) + points.max(0)) / 2.0
-    r = np.linalg.norm(points - centre, axis=1)
-    candidates = points[r >= best - r.max() - 1e-12]
-    block = 1024
-    for start in range(0, len(candidates), block):
-        chunk = candidates[start:start + block]
-        d2 = ((chunk[:, None, :] - candidates[None, :, :]) ** 2).sum(-1)
-        best = max(best, float(np.sqrt(d2.max())))
-    return best
-
-
-def _with_info(model: ObjectModel) -> ObjectModel:
-    """``model`` with its ``info`` cache filled from ``fast_diameter`` (the value ``info`` would
-    compute, without the quadratic cost of the generic routine on smooth, dense meshes)."""
-    lo, hi = model.vertices.min(axis=0), model.vertices.max(axis=0)
-    model.__dict__["info"] = ModelInfo(diameter=fast_diameter(model.vertices), min=lo, size=hi - lo)
-    return model
-
-
 def xyz_color(vertices: np.ndarray) -> np.ndarray:
     """(V, 3) float64 Eq. 4.2 colour of canonical ``vertices``: per-axis ``(x - min) / (max - min)``."""
     lo, hi = vertices.min(axis=0), vertices.max(axis=0)
@@ -754,7 +715,7 @@ def canonical_model(model: ObjectModel, cfg: TopologyConfig) -> CanonicalModel:
     if was_closed and not closed:
         raise RuntimeError(f"{model.name}: internal error, canonical preparation opened a closed surface")
     out_colors = None if colors is None else np.clip(np.round(colors), 0, 255).astype(np.uint8)
-    prepared = _with_info(dataclasses.replace(model, vertices=vertices, faces=faces, corner_uv=corner_uv,
+    prepared = (dataclasses.replace(model, vertices=vertices, faces=faces, corner_uv=corner_uv,
                                               vertex_colors=out_colors))
     report = TopologyReport(
         input_vertices=len(model.vertices), input_faces=len(model.faces), merged_vertices=int(merged),
@@ -1064,14 +1025,14 @@ class Variant:
 
     def model(self, canonical: CanonicalModel) -> ObjectModel:
         """The variant as an ObjectModel (canonical topology, UVs and texture, these vertices)."""
-        return _with_info(canonical.model.with_vertices(self.vertices))
+        return canonical.model.with_vertices(self.vertices)
 
 
 def xyz_colored(canonical: CanonicalModel, vertices: Optional[np.ndarray] = None) -> ObjectModel:
     """The canonical model (or a variant's ``vertices`` (V, 3)) coloured per vertex with Eq. 4.2
     (uint8, no texture): what a renderer's xyz map shows, for previews."""
     positions = canonical.model.vertices if vertices is None else np.asarray(vertices, np.float64)
-    return _with_info(dataclasses.replace(canonical.model, vertices=positions, corner_uv=None, texture=None,
+    return (dataclasses.replace(canonical.model, vertices=positions, corner_uv=None, texture=None,
                                           vertex_colors=canonical.xyz_color_u8))
 
 

@@ -31,15 +31,20 @@ def ray_lengths(K: np.ndarray, ys: np.ndarray, xs: np.ndarray) -> np.ndarray:
     return np.sqrt(np.einsum("cn,cn->n", rays, rays))
 
 
+def visible_pixels(ys: np.ndarray, xs: np.ndarray, depth_obj: np.ndarray, depth_scene: np.ndarray, K: np.ndarray,
+                   delta: float) -> np.ndarray:
+    """BOP's visibility test at silhouette pixels (ys, xs): z-depths of the object alone and of
+    the scene there (metres, 0 = missing) -> (N,) bool visible."""
+    scale = ray_lengths(K, ys, xs)
+    return (depth_obj * scale - depth_scene * scale <= delta) | (depth_scene <= 0)
+
+
 def visible_mask(silhouette: np.ndarray, depth_obj: np.ndarray, depth_scene: np.ndarray, K: np.ndarray,
                  delta: float) -> np.ndarray:
-    """BOP's visibility test on in-image arrays (z-depths in metres, 0 = missing)."""
+    """``visible_pixels`` on whole images: (H, W) silhouette and depths -> (H, W) bool."""
     ys, xs = np.nonzero(silhouette)
-    scale = ray_lengths(K, ys, xs)
-    d_obj = depth_obj[ys, xs] * scale
-    d_scene = depth_scene[ys, xs] * scale
-    ok = (d_obj - d_scene <= delta) | (depth_scene[ys, xs] <= 0)
     out = np.zeros_like(silhouette, dtype=bool)
+    ok = visible_pixels(ys, xs, depth_obj[ys, xs], depth_scene[ys, xs], K, delta)
     out[ys[ok], xs[ok]] = True
     return out
 

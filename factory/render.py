@@ -13,10 +13,10 @@ import cv2
 import numpy as np
 
 from factory.config import require, require_range
-from factory.frame import MAX_INSTANCES, Frame, InstanceGT, set_bit_plane
-from factory.gt import bbox_of, visib_fraction, visible_mask
+from factory.frame import MAX_INSTANCES, Frame, InstanceGT
+from factory.gt import bbox_of, visib_fraction, visible_pixels
 from factory.objects.model import ObjectModel
-from factory.raycast import RayScene
+from factory.raycast import RayScene, interpolate, sample_texture
 
 SHADOW_EPS = 2e-4  # metres: shadow-ray origins step off the surface by this much
 
@@ -86,6 +86,7 @@ class _Placed:
     normals: np.ndarray  # (V, 3) float32 world unit vertex normals
     xyz: Optional[np.ndarray]  # (V, 3) float32 canonical coordinates
     face_normals: np.ndarray  # (F, 3) float32 world
+    corner_uv: Optional[np.ndarray]  # (F, 3, 2) float32
     scene: Optional[RayScene] = None  # this object alone, for the amodal pass
 
 
@@ -148,7 +149,8 @@ class SceneRenderer:
             xyz = None if surface.xyz_vertices is None else np.asarray(surface.xyz_vertices, np.float32)
             face_normals = (surface.model.trimesh.face_normals @ R.T).astype(np.float32)
             alone = RayScene([(vertices, surface.model.faces)]) if surface.instance_id > 0 else None
-            self.placed.append(_Placed(surface, vertices, normals, xyz, face_normals, alone))
+            uv = None if surface.model.corner_uv is None else surface.model.corner_uv.astype(np.float32)
+            self.placed.append(_Placed(surface, vertices, normals, xyz, face_normals, uv, alone))
         self.scene = RayScene([(p.vertices, p.surface.model.faces) for p in self.placed])
         self.objects = [p for p in self.placed if p.surface.instance_id > 0]
         self._rays: dict = {}
@@ -212,7 +214,10 @@ class SceneRenderer:
                 nrm = placed.face_normals[prim]
             nrm[np.einsum("nc,nc->n", nrm, dirs[idx]) > 0] *= -1.0  # back faces shade like front faces
             normals[lo:hi] = nrm
-            albedo[lo:hi] = s.model.albedo_at(prim, bary, default=s.base_color)
+            if placed.corner_uv is not None and s.model.texture is not None:
+                albedo[lo:hi] = sample_texture(s.model.texture, interpolate(placed.corner_uv, prim, bary))
+            else:
+                albedo[lo:hi] = s.model.albedo_at(prim, bary, default=s.base_color)
             spec[lo:hi], shine[lo:hi] = s.specular, s.shininess
             if s.instance_id > 0:
                 instance[idx] = s.instance_id
@@ -303,25 +308,26 @@ class SceneRenderer:
         inside = (ui >= 0) & (ui < width) & (vi >= 0) & (vi < height)
         seen_in_scene = np.zeros(len(ui), bool)
         seen_in_scene[inside] = instance[vi[inside], ui[inside]] == k
+        # Where the scene's surface lies beyond the object's farthest point, no ray can meet the
+        # object (it would have been hit first): no amodal ray is needed there.
+        beyond = np.zeros(len(ui), bool)
+        beyond[inside] = depth[vi[inside], ui[inside]] > cam[:, 2].max() + 1e-6
         silhouette = seen_in_scene.copy()
         obj_depth = np.zeros(len(ui))
         obj_depth[seen_in_scene] = depth[vi[seen_in_scene], ui[seen_in_scene]]
-        todo = np.flatnonzero(~seen_in_scene)
+        todo = np.flatnonzero(~seen_in_scene & ~beyond)
         hits, _, _ = self._cast(T_w2c, rays[todo], placed.scene)
         silhouette[todo[hits.hit]] = True
         obj_depth[todo[hits.hit]] = hits.t[hits.hit]  # ray z = 1: the parameter is the z-depth
         px_all = int(silhouette.sum())
         bbox_obj = bbox_of(vi[silhouette], ui[silhouette])
         in_img = silhouette & inside
-        amodal = np.zeros((height, width), bool)
-        amodal[vi[in_img], ui[in_img]] = True
-        depth_obj_img = np.zeros((height, width))
-        depth_obj_img[vi[in_img], ui[in_img]] = obj_depth[in_img]
-        visib = visible_mask(amodal, depth_obj_img, depth, K, self.cfg.visib_delta)
-        px_valid = int((amodal & (depth > 0)).sum())
-        px_visib = int(visib.sum())
-        set_bit_plane(amodal_bits, k, amodal)
-        set_bit_plane(visib_bits, k, visib)
-        ys, xs = np.nonzero(visib)
-        return InstanceGT(k, s.obj_id, s.variant_id, s.is_target, T_m2c, bbox_obj, bbox_of(ys, xs),
-                          px_all, px_valid, px_visib, visib_fraction(px_visib, px_all))
+        ys, xs, d_obj = vi[in_img], ui[in_img], obj_depth[in_img]
+        d_scene = depth[ys, xs]
+        visible = visible_pixels(ys, xs, d_obj, d_scene, K, self.cfg.visib_delta)
+        bit = np.uint64(1) << np.uint64(k - 1)
+        amodal_bits[ys, xs] |= bit
+        visib_bits[ys[visible], xs[visible]] |= bit
+        px_visib = int(visible.sum())
+        return InstanceGT(k, s.obj_id, s.variant_id, s.is_target, T_m2c, bbox_obj, bbox_of(ys[visible], xs[visible]),
+                          px_all, int((d_scene > 0).sum()), px_visib, visib_fraction(px_visib, px_all))

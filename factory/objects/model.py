@@ -109,18 +109,32 @@ class ObjectModel:
 
 
 def diameter(vertices: np.ndarray) -> float:
-    """Largest distance between two vertices (the farthest pair lies on the convex hull)."""
+    """Largest distance between two vertices, exact.
+
+    The farthest pair lies on the convex hull. A farthest-point walk gives a lower bound D0; a
+    pair can only beat it if both points lie at least ``D0 - r_max`` from the bbox centre, so
+    only those are compared pairwise (milliseconds instead of seconds on dense smooth meshes).
+    """
     points = np.asarray(vertices, dtype=np.float64)
     if len(points) < 2:
         return 0.0
     try:
         points = points[ConvexHull(points).vertices]
     except (QhullError, ValueError):
-        pass  # flat or tiny point sets: brute force over all of them
+        pass  # flat or tiny point sets: all points stay candidates
+    anchor = points[0]
     best = 0.0
-    block = 2048
-    for start in range(0, len(points), block):
-        chunk = points[start:start + block]
-        d2 = ((chunk[:, None, :] - points[None, :, :]) ** 2).sum(-1)
-        best = max(best, float(d2.max()))
-    return float(np.sqrt(best))
+    for _ in range(4):
+        dist = np.linalg.norm(points - anchor, axis=1)
+        far = int(np.argmax(dist))
+        best = max(best, float(dist[far]))
+        anchor = points[far]
+    centre = (points.min(0) + points.max(0)) / 2.0
+    radius = np.linalg.norm(points - centre, axis=1)
+    candidates = points[radius >= best - radius.max() - 1e-12]
+    block = 1024
+    for start in range(0, len(candidates), block):
+        chunk = candidates[start:start + block]
+        d2 = ((chunk[:, None, :] - candidates[None, :, :]) ** 2).sum(-1)
+        best = max(best, float(np.sqrt(d2.max())))
+    return best

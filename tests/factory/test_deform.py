@@ -12,7 +12,7 @@ import yaml
 
 from factory.config import ConfigError, from_dict
 from factory.deform import (BendConfig, DeformConfig, DentConfig, NoiseConfig, QualityLimits, TopologyConfig,
-                            axial_stretch, bend_vertices, canonical_model, chain_frame, deform, dent_offsets, draw_chain, fast_diameter,
+                            axial_stretch, bend_vertices, canonical_model, chain_frame, deform, dent_offsets, draw_chain, 
                             make_variant, noise_offsets, variant_stats, xyz_color)
 from factory.noise import distorted_noise, gradient_noise, permutation_table
 from factory.objects.model import ObjectModel, diameter
@@ -142,10 +142,13 @@ def test_vertex_budget_is_enforced_with_a_clear_error():
         canonical_model(cylinder_model(), TopologyConfig(subdivide_divisor=200, max_vertices=5000))
 
 
-def test_fast_diameter_is_exact(canonical_household):
+def test_pruned_diameter_is_exact_on_a_dense_mesh(canonical_household):
+    from scipy.spatial import ConvexHull
+    from scipy.spatial.distance import pdist
     rng = derive_rng(0, "test")
     for points in (rng.normal(size=(500, 3)), canonical_household["pastry"].model.vertices):
-        assert fast_diameter(points) == diameter(points)
+        hull = points[ConvexHull(points).vertices]
+        assert np.isclose(diameter(points), pdist(hull).max(), rtol=0, atol=1e-15)
 
 
 # ---------------------------------------------------------------- bone chain (Eqs. 4.5-4.7)
@@ -338,7 +341,7 @@ def test_noise_is_bounded_smooth_and_respects_its_region(canonical_household):
     moved = np.linalg.norm(regional, axis=1) > 0
     assert 0 < moved.mean() < 0.6
     extent = canonical.model.vertices[moved]
-    assert fast_diameter(extent) <= 2 * 0.2 * d + 1e-9
+    assert diameter(extent) <= 2 * 0.2 * d + 1e-9
     other = noise_offsets(canonical, NoiseConfig(strength=0.01), rng=derive_rng(1, "noise-test"))
     assert not np.allclose(other, offsets)
     assert noise_offsets(canonical, NoiseConfig(strength=0.0), rng=derive_rng(0, "noise-test")) is None
@@ -350,7 +353,7 @@ def test_dents_push_inwards_locally(canonical_household):
     offsets = dent_offsets(canonical, cfg, rng=derive_rng(2, "dent-test"))
     moved = np.linalg.norm(offsets, axis=1) > 0
     assert 0 < moved.mean() < 0.2
-    assert fast_diameter(canonical.model.vertices[moved]) <= 2 * 0.1 * canonical.diameter + 1e-9
+    assert diameter(canonical.model.vertices[moved]) <= 2 * 0.1 * canonical.diameter + 1e-9
     inward = np.einsum("ij,ij->i", offsets[moved], canonical.vertex_normals[moved])
     assert (inward <= 1e-12).all() and inward.min() < -1e-4
     assert variant_stats(canonical, canonical.model.vertices + offsets).volume_ratio < 1.0
