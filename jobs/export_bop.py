@@ -9,7 +9,6 @@ later and only the shards committed since are written (a complete scene folder i
 a half-written one redone). Failed and pending shards are listed as left out. Exit code 1
 only when a scene could not be exported; 2 for a bad config.
 """
-import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,7 +25,6 @@ from storage.bop import (BopExportConfig, ExportLock, clear_partials, export_sha
                          prepare_dataset, utc_date)
 from storage.runstore import RunStore
 
-log = logging.getLogger("poseforge.export")
 
 
 @dataclass

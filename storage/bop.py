@@ -36,21 +36,31 @@ import json
 import os
 import re
 import shutil
+import socket
 import uuid
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from functools import cached_property
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple
 
+import cv2
 import numpy as np
+import trimesh
 
+from factory import bop_checks
+from factory.bop_checks import clip_bbox
 from factory.config import require, require_choice
 from factory.frame import MAX_INSTANCES, Frame, InstanceGT, bit_plane, set_bit_plane
+from factory.gt import bbox_from_mask
 from factory.objects.model import ObjectModel, diameter
+from factory.raycast import RayScene
 from storage import schema
 from storage.images import decode_image, encode_image
+from storage.location import Location
 from storage.meshes import ply_bytes, split_uv_seams
+from storage.objects_store import StoredObject
+from storage.runstore import config_diff
+from storage.shards import ShardReader
 
 DEFAULT_SPLIT = "train_pbr"
 VARIANT_ID_FACTOR = 1000
@@ -212,17 +222,12 @@ def coco_bbox(mask: np.ndarray) -> List[int]:
     return [int(cols[0]), int(rows[0]), int(cols[-1] - cols[0] + 1), int(rows[-1] - rows[0] + 1)]
 
 
-MASK_PNG_PARAMS = None  # set on first use (cv2 constants): zlib level 1, no row filter
+MASK_PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
 
 
 def mask_png(mask: np.ndarray) -> bytes:
     """PNG bytes of a (H, W) bool mask as 0/255 uint8. Masks are mostly zeros: without row
     filters zlib level 1 encodes them ~40% faster than OpenCV's default, a few hundred bytes larger."""
-    import cv2
-
-    global MASK_PNG_PARAMS
-    if MASK_PNG_PARAMS is None:
-        MASK_PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
     ok, buffer = cv2.imencode(".png", mask.view(np.uint8) * np.uint8(255), MASK_PNG_PARAMS)
     if not ok:
         raise ValueError(f"OpenCV could not encode a mask of shape {mask.shape}")
@@ -239,7 +244,7 @@ def instance_masks(amodal_bits: np.ndarray, visib_bits: np.ndarray, gt: Instance
     """
     height, width = amodal_bits.shape
     full, seen = np.zeros((height, width), bool), np.zeros((height, width), bool)
-    x, y, w, h = _clip(gt.bbox_obj, width, height)
+    x, y, w, h = clip_bbox(gt.bbox_obj, width, height)
     if w >= 0:
         window = (slice(y, y + h + 1), slice(x, x + w + 1))
         full[window] = bit_plane(amodal_bits[window], gt.instance_id)
@@ -249,12 +254,6 @@ def instance_masks(amodal_bits: np.ndarray, visib_bits: np.ndarray, gt: Instance
     elif gt.px_count_valid == 0 and gt.px_count_visib == 0:
         return full, seen
     return bit_plane(amodal_bits, gt.instance_id), bit_plane(visib_bits, gt.instance_id)
-
-
-def _clip(bbox, width: int, height: int) -> Tuple[int, int, int, int]:
-    from factory.bop_checks import clip_bbox
-
-    return clip_bbox(bbox, width, height)
 
 
 def encode_xyz(xyz_m: np.ndarray, owner: np.ndarray, lo_mm: np.ndarray, size_mm: np.ndarray) -> np.ndarray:
@@ -529,8 +528,6 @@ def export_shard(root: Path, reader, config: BopExportConfig, *, dataset_name: s
 
 def check_or_write_export_json(root: Path, identity: dict) -> None:
     """Record what makes this dataset (run, its config hash, export options) or refuse a mismatch."""
-    from storage.runstore import config_diff
-
     path = Path(root) / EXPORT_JSON
     if path.is_file():
         held = read_json(path)
@@ -564,8 +561,6 @@ class ExportLock:
         self.path = Path(root) / ".export.lock"
 
     def __enter__(self):
-        import socket
-
         self.path.parent.mkdir(parents=True, exist_ok=True)
         me = {"host": socket.gethostname(), "pid": os.getpid()}
         for _ in range(2):
@@ -626,9 +621,6 @@ class ExportPlan:
 def plan_export(store, root: Path, config: BopExportConfig) -> ExportPlan:
     """Committed shards without a complete scene folder are to do; failed and pending shards are
     left out (with the failure's reason). ``store``: a ``storage.runstore.RunStore``."""
-    from storage.objects_store import StoredObject
-    from storage.shards import ShardReader
-
     todo, done, left, pairs, frames = [], [], {}, set(), 0
     for state in store.shard_states():
         if state.state != "committed":
@@ -651,9 +643,6 @@ def prepare_dataset(store, root: Path, config: BopExportConfig, plan: ExportPlan
     """Before any scene: ``export.json`` (checked against an earlier export), ``camera.json`` (from
     the first shard to export, if there is none yet) and the models the plan needs. Returns the
     xyz normalisation (base obj_id -> {"min", "size"} mm) or None without xyz maps."""
-    from storage.objects_store import StoredObject
-    from storage.shards import ShardReader
-
     root = Path(root)
     manifest = store.manifest()
     check_or_write_export_json(root, {"format": "poseforge-bop", "format_version": 1, "run": store.url,
@@ -680,9 +669,6 @@ def prepare_dataset(store, root: Path, config: BopExportConfig, plan: ExportPlan
 def export_shard_from(run_url: str, root: Path, shard_id: int, config: BopExportConfig, *, dataset_name: str,
                       date: str) -> dict:
     """Export one committed shard of the run at ``run_url`` (a unit of work: skips a complete scene)."""
-    from storage.location import Location
-    from storage.shards import ShardReader
-
     root = Path(root)
     reader = ShardReader(Location(run_url), shard_id)
     if scene_done(scene_dir(root, config.split, shard_id), reader.record):
@@ -720,8 +706,6 @@ def ply_header(path: Path) -> Tuple[List[str], int]:
 
 def read_ply_mesh(path: Path) -> Tuple[np.ndarray, np.ndarray]:
     """(vertices (V, 3) float64, faces (F, 3) int64) of a PLY model, in the file's units (BOP: mm)."""
-    import trimesh
-
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: model file not found")
@@ -835,7 +819,6 @@ class BopDataset:
         for gt_id in range(len(scene.gt[im_id])):
             full = read_image_file(folder / mask_name("mask", im_id, gt_id)) > 0
             seen = read_image_file(folder / mask_name("mask_visib", im_id, gt_id)) > 0
-            from factory.gt import bbox_from_mask
             out.append({"bbox_obj": list(bbox_from_mask(full)), "bbox_visib": list(bbox_from_mask(seen)),
                         "px_count_all": int(full.sum()), "px_count_valid": int(full.sum()),
                         "px_count_visib": int(seen.sum()),
@@ -934,7 +917,7 @@ class BopDataset:
 
 def load_objects(root: Path, variants: Mapping[int, dict], max_points: int = 2000) -> Dict[int, Any]:
     """``ObjectEntry`` per object of ``root/models`` (base objects only when ``variants`` maps ids)."""
-    from factory.train.dataset import ObjectEntry
+    from factory.train.dataset import ObjectEntry  # imports torch: only when a trainer asks for the objects
 
     path = Path(root) / MODELS_INFO
     infos = int_keys(read_json(path), str(path))
@@ -1118,8 +1101,6 @@ class _Checker:
             self.fail("dataset", path, "json", f"'depth_scale' must be a positive number, got {cam['depth_scale']!r}")
 
     def check_models(self) -> None:
-        from factory.raycast import RayScene
-
         path = self.root / MODELS_INFO
         infos = self.load_json("models", path)
         if not isinstance(infos, dict):
@@ -1389,8 +1370,6 @@ class _Checker:
         return mask > 0
 
     def check_gt(self, scene_id, im_id, gt_id, folder, K, depth_scale, gt, info, depth, shape) -> None:
-        from factory import bop_checks
-
         where = f"scene {scene_id:06d} image {im_id:06d} gt {gt_id}"
         gt_path, info_path = folder / "scene_gt.json", folder / "scene_gt_info.json"
         pose_ok = isinstance(gt, dict) and _is_int(gt.get("obj_id")) and _numbers(gt.get("cam_R_m2c"), 9) \
@@ -1457,8 +1436,6 @@ class _Checker:
     def check_xyz_geometry(self, where, folder, im_id, gt_id, obj_id, info, K, R, t) -> None:
         """The decoded xyz map against the canonical coordinates the posed model (its own, possibly
         deformed mesh) shows at each pixel: median difference under ``xyz_median_mm``."""
-        from factory import bop_checks
-
         path = folder / mask_name("xyz", im_id, gt_id)
         base = self.bases.get(obj_id)
         if not path.is_file() or base is None or base not in self.normalisation or base not in self.meshes \
@@ -1513,8 +1490,6 @@ class _Checker:
                                                    f"= {expected_fract:.4f}")
         if full is None or seen is None:
             return
-        from factory import bop_checks
-
         stats = bop_checks.mask_stats(full, seen, depth if depth is not None else np.ones(full.shape))
         mask_file, visib_file = mask_name("mask", im_id, gt_id), mask_name("mask_visib", im_id, gt_id)
         if stats.px_count_visib != info["px_count_visib"]:
@@ -1585,9 +1560,7 @@ def _expand(bbox, margin: int):
 
 
 def rotation_err(values) -> float:
-    from factory.bop_checks import rotation_error
-
-    return rotation_error(np.asarray(values, np.float64).reshape(3, 3))
+    return bop_checks.rotation_error(np.asarray(values, np.float64).reshape(3, 3))
 
 
 def check_bop(path, split: str = DEFAULT_SPLIT, *, geometry: bool = True, every: int = 1,
