@@ -27,6 +27,7 @@ from storage.shards import ShardReader, ShardWriter
 WIDTH, HEIGHT = 640, 480
 K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
 SCENES, VIEWS = 2, 6
+ROUNDS = 5
 
 
 def _look_at(eye, target):
@@ -110,11 +111,17 @@ def main() -> None:
         print(f"{n} frames {WIDTH}x{HEIGHT}, {n_gt} target instances ({n_gt / n:.1f} per frame)")
         print(f"baseline  generation (factory.render, scene set-up included): {1000 * render_s:7.1f} ms/frame "
               f"= {1 / render_s:6.1f} frames/s/core")
-        for label, config in (("BOP core (jpg + depth + masks + JSON)", bop.BopExportConfig(xyz=False, coco=False)),
-                              ("  + scene_gt_coco.json (RLE)", bop.BopExportConfig(xyz=False, coco=True)),
-                              ("  + xyz/ maps (full export)", bop.BopExportConfig(xyz=True, coco=True)),
-                              ("full export, png rgb", bop.BopExportConfig(rgb_format="png"))):
-            cpu, wall = min((export_once(run_url, reader, work / "ds", config) for _ in range(3)), key=lambda r: r[0])
+        configs = (("BOP core (jpg + depth + masks + JSON)", bop.BopExportConfig(xyz=False, coco=False)),
+                   ("  + scene_gt_coco.json (RLE)", bop.BopExportConfig(xyz=False, coco=True)),
+                   ("  + xyz/ maps (full export)", bop.BopExportConfig(xyz=True, coco=True)),
+                   ("full export, png rgb", bop.BopExportConfig(rgb_format="png")))
+        best = {label: (np.inf, np.inf) for label, _ in configs}
+        for _ in range(ROUNDS):  # interleaved, best of each: other load on the machine only ever adds time
+            for label, config in configs:
+                cpu, wall = export_once(run_url, reader, work / "ds", config)
+                best[label] = (min(best[label][0], cpu), min(best[label][1], wall))
+        for label, _ in configs:
+            cpu, wall = best[label]
             print(f"export    {label:<38}: {1000 * cpu / n:7.1f} ms/frame = {n / cpu:6.1f} frames/s/core "
                   f"(wall {n / wall:6.1f} frames/s; {render_s / (cpu / n):5.1f}x generation speed; target >= 50)")
         seconds, disagree = gt_info_from_masks(reader)

@@ -258,9 +258,12 @@ def instance_masks(amodal_bits: np.ndarray, visib_bits: np.ndarray, gt: Instance
 
 def encode_xyz(xyz_m: np.ndarray, owner: np.ndarray, lo_mm: np.ndarray, size_mm: np.ndarray) -> np.ndarray:
     """(h, w, 3) uint16 xyz PNG content: canonical coordinates ``xyz_m`` (metres) where ``owner``, else 0."""
-    norm = (xyz_m.astype(np.float64) * 1000.0 - lo_mm) / np.maximum(size_mm, 1e-9)
-    coded = 1 + np.round(np.clip(norm, 0.0, 1.0) * XYZ_LEVELS)
-    return np.where(owner[..., None], coded, 0).astype(np.uint16)
+    scale = XYZ_LEVELS * 1000.0 / np.maximum(np.asarray(size_mm, np.float64), 1e-9)
+    offset = 1.0 - np.asarray(lo_mm, np.float64) * scale / 1000.0
+    out = np.zeros(owner.shape + (3,), np.uint16)
+    values = xyz_m[owner].astype(np.float64) * scale + offset
+    out[owner] = np.clip(np.rint(values), 1, XYZ_LEVELS + 1)
+    return out
 
 
 def decode_xyz(coded: np.ndarray, lo_mm: np.ndarray, size_mm: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
