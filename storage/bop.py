@@ -249,7 +249,8 @@ def instance_masks(amodal_bits: np.ndarray, visib_bits: np.ndarray, gt: Instance
         window = (slice(y, y + h + 1), slice(x, x + w + 1))
         full[window] = bit_plane(amodal_bits[window], gt.instance_id)
         seen[window] = bit_plane(visib_bits[window], gt.instance_id)
-        if int((full[window] & (depth[window] > 0)).sum()) == gt.px_count_valid and int(seen[window].sum()) == gt.px_count_visib:
+        valid = int((full[window] & (depth[window] > 0)).sum())
+        if valid == gt.px_count_valid and int(seen[window].sum()) == gt.px_count_visib:
             return full, seen
     elif gt.px_count_valid == 0 and gt.px_count_visib == 0:
         return full, seen
@@ -1151,8 +1152,9 @@ class _Checker:
             stated_lo = np.array([info["min_x"], info["min_y"], info["min_z"]], float)
             stated_size = np.array([info["size_x"], info["size_y"], info["size_z"]], float)
             if np.abs(stated_lo - lo).max() > tol or np.abs(stated_size - (hi - lo)).max() > tol:
-                self.fail(where, path, "model", f"min/size {stated_lo.round(3).tolist()}/{stated_size.round(3).tolist()} "
-                                                f"disagree with the PLY's vertices {lo.round(3).tolist()}/{(hi - lo).round(3).tolist()}")
+                self.fail(where, path, "model",
+                          f"min/size {stated_lo.round(3).tolist()}/{stated_size.round(3).tolist()} disagree with the "
+                          f"PLY's vertices {lo.round(3).tolist()}/{(hi - lo).round(3).tolist()}")
             dia = diameter(vertices)
             if abs(float(info["diameter"]) - dia) > max(tol, 1e-4 * dia):
                 self.fail(where, path, "model", f"diameter {info['diameter']:.3f} mm, the PLY's vertices give {dia:.3f} mm")
