@@ -391,3 +391,15 @@ def test_xyz_of_a_deformed_instance_is_canonical_and_checked(exported, tmp_path)
     report = bop.check_bop(root)
     assert [(v.where, v.check) for v in report.violations] == [("scene 000000 image 000000 gt 1", "xyz")], \
         "\n".join(map(str, report.violations))
+
+
+def test_checker_flags_model_files(exported, tmp_path):
+    root = copy_of(exported, tmp_path)
+    ply = root / "models/obj_000006.ply"
+    ply.write_bytes(ply.read_bytes().replace(b"property float x\n", b"property float32 x\n", 1))
+    _edit_json(root / bop.MODELS_INFO, lambda info: info["3"].update(size_x=info["3"]["size_x"] + 1.0))
+    report = bop.check_bop(root, geometry=False)
+    messages = {(v.where, v.check, v.path): v.message for v in report.violations}
+    assert "float32" in messages[("model 6", "model", "models/obj_000006.ply")]
+    assert "disagree with the PLY's vertices" in messages[("model 3", "model", "models/models_info.json")]
+    assert len(report.violations) == 2, "\n".join(map(str, report.violations))
