@@ -17,6 +17,10 @@ $(STAMP): pyproject.toml
 
 demo: $(STAMP)
 	$(BIN)/forge-objects out=$(DEMO_DIR)/objects.png
+	$(BIN)/forge-generate run_dir=$(DEMO_DIR)/run
+	$(BIN)/forge-export run_dir=$(DEMO_DIR)/run out_dir=$(DEMO_DIR)/bop
+	$(BIN)/forge-check-bop $(DEMO_DIR)/bop --every 5
+	@echo "demo: run store $(DEMO_DIR)/run (forge-status $(DEMO_DIR)/run), BOP dataset $(DEMO_DIR)/bop, sheets $(DEMO_DIR)/objects.png $(DEMO_DIR)/run/contact_sheet.png"
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

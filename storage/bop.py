@@ -1513,7 +1513,12 @@ class _Checker:
             self.fail(where, folder / mask_file, "gt_info", f"{stats.count_mask} pixels, but px_count_all is "
                                                             f"{info['px_count_all']} with bbox_obj inside the image")
         clipped = bop_checks.clip_bbox(info["bbox_obj"], width, height)
-        if tuple(stats.bbox_mask) != tuple(clipped):
+        # A truncated silhouette's in-image part can be narrower than bbox_obj cut to the image
+        # (the object may reach a row only outside the image), so then only containment holds.
+        mx, my, mw, mh = stats.bbox_mask
+        cx, cy, cw, ch = clipped
+        contained = mw < 0 or (cw >= 0 and mx >= cx and my >= cy and mx + mw <= cx + cw and my + mh <= cy + ch)
+        if (inside and tuple(stats.bbox_mask) != tuple(clipped)) or not contained:
             self.fail(where, folder / mask_file, "gt_info", f"bbox {list(stats.bbox_mask)}, but bbox_obj "
                                                             f"{info['bbox_obj']} cut to the image is {list(clipped)}")
         if tuple(stats.bbox_visib) != tuple(info["bbox_visib"]):
