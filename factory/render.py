@@ -12,11 +12,12 @@ from typing import List, Optional
 import cv2
 import numpy as np
 
+from factory import shading
 from factory.config import require, require_range
 from factory.frame import MAX_INSTANCES, Frame, InstanceGT
 from factory.gt import bbox_of, visib_fraction, visible_pixels
 from factory.objects.model import ObjectModel
-from factory.raycast import RayScene, interpolate, sample_texture
+from factory.raycast import RayScene, sample_texture
 
 SHADOW_EPS = 2e-4  # metres: shadow-ray origins step off the surface by this much
 
@@ -102,19 +103,9 @@ def draw_lights(cfg: RenderConfig, *, rng: np.random.Generator, center: np.ndarr
     return lights, float(rng.uniform(*cfg.ambient))
 
 
-def _blend(bary: np.ndarray, per_vertex: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Barycentric blend of per-vertex values (V, C) over hit triangles (faces (N, 3), bary (N, 3))."""
-    return (bary[:, 0:1] * per_vertex[faces[:, 0]] + bary[:, 1:2] * per_vertex[faces[:, 1]]
-            + bary[:, 2:3] * per_vertex[faces[:, 2]])
-
-
 def rotate(R: np.ndarray, v: np.ndarray) -> np.ndarray:
     """``v @ R.T`` for (N, 3) rows; einsum, because BLAS matmul of (N, 3) x (3, 3) is slow here."""
     return np.einsum("ck,nk->nc", R, v)
-
-
-def _normalized(v: np.ndarray) -> np.ndarray:
-    return v / (np.sqrt(np.einsum("nc,nc->n", v, v))[:, None] + np.float32(1e-12))
 
 
 def pixel_rays(K: np.ndarray, width: int, height: int, x0: int = 0, y0: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -192,7 +183,7 @@ class SceneRenderer:
         lit = np.flatnonzero(hits.hit)
         lit = lit[np.argsort(hits.geom[lit], kind="stable")]  # rays grouped by surface
         geoms = hits.geom[lit]
-        bary_all = hits.barycentric()[lit]
+        u_all, v_all = hits.u[lit], hits.v[lit]
         points = np.empty((len(lit), 3), np.float32)
         normals = np.empty((len(lit), 3), np.float32)
         albedo = np.empty((len(lit), 3), np.float32)
@@ -206,23 +197,23 @@ class SceneRenderer:
             placed = self.placed[g]
             s = placed.surface
             idx = lit[lo:hi]
-            prim, bary = hits.prim[idx], bary_all[lo:hi]
-            faces = s.model.faces[prim]
+            prim, u, v = hits.prim[idx], u_all[lo:hi], v_all[lo:hi]
+            faces = s.model.faces
             if s.smooth:
-                nrm = _normalized(_blend(bary, placed.normals, faces))
+                nrm = shading.blend_vertices(placed.normals, faces, prim, u, v)
             else:
                 nrm = placed.face_normals[prim]
-            nrm[np.einsum("nc,nc->n", nrm, dirs[idx]) > 0] *= -1.0  # back faces shade like front faces
+            nrm = shading.facing_normals(nrm, dirs[idx])  # back faces shade like front faces
             normals[lo:hi] = nrm
             if placed.corner_uv is not None and s.model.texture is not None:
-                albedo[lo:hi] = sample_texture(s.model.texture, interpolate(placed.corner_uv, prim, bary))
+                albedo[lo:hi] = sample_texture(s.model.texture, shading.blend_corners(placed.corner_uv, prim, u, v))
             else:
-                albedo[lo:hi] = s.model.albedo_at(prim, bary, default=s.base_color)
+                albedo[lo:hi] = s.model.albedo_at(prim, np.stack([1 - u - v, u, v], axis=1), default=s.base_color)
             spec[lo:hi], shine[lo:hi] = s.specular, s.shininess
             if s.instance_id > 0:
                 instance[idx] = s.instance_id
                 if placed.xyz is not None:
-                    xyz[idx] = _blend(bary, placed.xyz, faces)
+                    xyz[idx] = shading.blend_vertices(placed.xyz, faces, prim, u, v)
             if normal_cam is not None:
                 normal_cam[idx] = rotate(R_w2c.astype(np.float32), nrm)
         depth[lit] = hits.t[lit]  # rays have z = 1 in the camera frame: the ray parameter is the z-depth
@@ -253,30 +244,22 @@ class SceneRenderer:
 
         Returns ((N, 3) float32 linear colour, seconds spent on shadow rays).
         """
-        P, N = points, normals
-        view = _normalized(eye.astype(np.float32) - P)
-        diffuse = np.full(P.shape, self.ambient, np.float32)
-        highlight = np.zeros(P.shape, np.float32)
+        lit_by = np.zeros((len(self.lights), len(points)), bool)
         shadow_time = 0.0
-        for light in self.lights:
-            to_light = light.position.astype(np.float32) - P
-            dist = np.sqrt(np.einsum("nc,nc->n", to_light, to_light))
-            L = to_light / (dist[:, None] + np.float32(1e-12))
-            cos = np.einsum("nc,nc->n", N, L)
-            reach = cos > 0
+        for l, light in enumerate(self.lights):
+            position = light.position.astype(np.float32)
             if self.cfg.shadows:
                 start = time.perf_counter()
-                cand = np.flatnonzero(reach)
-                blocked = self.scene.occluded(P[cand] + N[cand] * SHADOW_EPS, to_light[cand], 0.999)
-                reach[cand[blocked]] = False
+                origins, directions, index = shading.shadow_rays(points, normals, position, np.float32(SHADOW_EPS))
+                lit_by[l, index[~self.scene.occluded(origins, directions, 0.999)]] = True
                 shadow_time += time.perf_counter() - start
-            falloff = np.where(reach, 1.0 / np.maximum(dist, 0.1) ** 2, 0.0).astype(np.float32)
-            color = light.color.astype(np.float32)
-            diffuse += (np.maximum(cos, 0.0) * falloff)[:, None] * color
-            half = _normalized(L + view)
-            blinn = np.maximum(np.einsum("nc,nc->n", N, half), 0.0) ** shine
-            highlight += (blinn * spec * falloff)[:, None] * color
-        return albedo * diffuse + highlight, shadow_time
+            else:
+                lit_by[l] = True  # the kernel still skips points facing away
+        positions = np.array([light.position for light in self.lights], np.float32).reshape(-1, 3)
+        colors = np.array([light.color for light in self.lights], np.float32).reshape(-1, 3)
+        color = shading.shade(points, normals, albedo, spec, shine, eye.astype(np.float32), positions, colors, lit_by,
+                              np.float32(self.ambient))
+        return color, shadow_time
 
     def _sensor(self, linear: np.ndarray, *, rng: np.random.Generator) -> np.ndarray:
         """Tone, noise and blur: (H, W, 3) float radiance -> uint8."""
