@@ -19,6 +19,7 @@ import shutil
 import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import List, Optional
 
 import numpy as np
@@ -48,12 +49,16 @@ class PhysicsConfig:
     drop_height : height of a body's lowest point above the floor at release, metres; bodies
         whose bounding boxes would overlap are raised above the ones already placed.
     placement_tries : (x, y) draws per body; the one needing the least raising is used.
-    density : kg/m^3 (hollow household packaging is light).
+    density : kg/m^3 (hollow household packaging is light); mass = volume x density ...
+    mass_range : ... clipped to this, kg. Bullet's solver lets very light bodies sink under and
+        jitter beneath very heavy ones; the default keeps mass ratios within 30:1.
     lateral_friction, restitution : per body; the floor and walls use 1.0 for both, so with
         Bullet's product rule the drawn values are the body-floor coefficients.
     rolling_friction, spinning_friction : metres; keep round bodies from rolling forever.
     linear_damping, angular_damping : Bullet's per-body velocity damping, 1/s.
     time_step : seconds per step; solver_iterations : Bullet's constraint-solver iterations.
+    maximal_coordinates : bodies as Bullet rigid bodies instead of one-link multibodies; no
+        clear speed or settling difference measured on household piles, so off by default.
     max_steps : step cap; a body still moving then is dropped as 'not settled'.
     rest_linear, rest_angular : a body is at rest when its speed now and its mean speed over
         the last ``rest_steps`` consecutive steps are below these (m/s, rad/s).
@@ -86,6 +91,7 @@ class PhysicsConfig:
     angular_damping: float = 0.1
     time_step: float = 1.0 / 240.0
     solver_iterations: int = 100
+    maximal_coordinates: bool = False
     max_steps: int = 2400
     rest_linear: float = 0.005
     rest_angular: float = 0.05
@@ -162,8 +168,9 @@ class BodySpec:
         object.__setattr__(self, "vertices", vertices)
         object.__setattr__(self, "faces", faces)
 
-    @property
+    @cached_property
     def digest(self) -> str:
+        """Hash of the geometry, to catch one cache key used for two meshes."""
         return hashlib.blake2b(self.vertices.tobytes() + self.faces.tobytes(), digest_size=16).hexdigest()
 
 
@@ -282,7 +289,10 @@ def _mass_and_hull(body: BodySpec, hull_tolerance: float) -> CollisionGeometry:
     except ValueError as exc:
         raise ValueError(f"body {body.key}: {exc}") from None
     hull = (hull - com) @ axes
-    return CollisionGeometry(T_model_body, volume, np.maximum(moments, 0.0), hull)
+    moments = np.maximum(moments, 0.0)
+    for array in (T_model_body, moments, hull):
+        array.setflags(write=False)
+    return CollisionGeometry(T_model_body, volume, moments, hull)
 
 
 @contextlib.contextmanager
@@ -474,7 +484,8 @@ class DropSimulation:
 
     def current_poses(self) -> np.ndarray:
         """(N, 4, 4) float64 T_world_model of every body as the engine has it now."""
-        self.client
+        if self._client is None:
+            raise RuntimeError("drop simulation already closed")
         return self._read_poses()
 
     def __exit__(self, *exc):
@@ -516,7 +527,8 @@ class DropSimulation:
             density = self.masses[i] / (geometry.volume * s ** 3)
             shape = self._shape(i, geometry, s)
             rotation, position = placements[i]
-            body_id = c.createMultiBody(self.masses[i], shape, -1, position.tolist(), rotation.as_quat().tolist())
+            body_id = c.createMultiBody(self.masses[i], shape, -1, position.tolist(), rotation.as_quat().tolist(),
+                                        useMaximalCoordinates=cfg.maximal_coordinates)
             c.changeDynamics(body_id, -1, mass=self.masses[i], lateralFriction=friction, restitution=restitution,
                              rollingFriction=cfg.rolling_friction, spinningFriction=cfg.spinning_friction,
                              linearDamping=cfg.linear_damping, angularDamping=cfg.angular_damping,

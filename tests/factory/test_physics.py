@@ -202,14 +202,15 @@ def test_client_disconnected_after_drop_and_after_error(monkeypatch):
 
 
 def test_bodies_that_roll_out_are_dropped_and_said():
-    """Low walls, lively spheres: some leave; each one said to have left is really outside."""
+    """Low walls, lively spheres: some leave; each one said to have left is really outside, and
+    the ones still rolling away outside do not hold the simulation up."""
     spheres = [mesh_body(("ball",), trimesh.creation.icosphere(subdivisions=2, radius=0.03), is_target=False)
                for _ in range(10)]
-    cfg = PhysicsConfig(box_size=[0.2, 0.2], drop_area=[0.2, 0.2], wall_height=0.004, drop_height=[0.1, 0.3],
+    cfg = PhysicsConfig(box_size=[0.3, 0.3], drop_area=[0.3, 0.3], wall_height=0.02, drop_height=[0.1, 0.3],
                         restitution=[0.6, 0.9], rolling_friction=0.0, spinning_friction=0.0, max_steps=1200)
     result = drop(spheres, cfg, rng=np.random.default_rng(2))
     left = result.reasons == "left the box"
-    assert left.any(), result.summary()
+    assert 0 < left.sum() < 10 and result.settled, result.summary()
     half = 0.5 * np.asarray(cfg.box_size)
     for i, body in enumerate(spheres):
         outside = np.any(np.abs(posed(body, result.poses[i])[:, :2]) > half + cfg.max_penetration)

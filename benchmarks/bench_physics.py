@@ -1,0 +1,86 @@
+"""Physics time per scene: 7 targets + 6 distractors and 20 targets + 10 distractors.
+
+Targets: the household set, drawn with replacement; distractors: pybullet_data meshes and
+primitives, rescaled to a 6-15 cm diameter. Each scene is dropped twice, identically: with a
+cold ``ShapeCache`` (collision geometry computed from the meshes, the first scene of a task:
+the baseline) and with a warm one (every later scene of a task). Target: < 2 s per scene.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from factory.objects.distractors import distractor_objects
+from factory.objects.household import household_objects
+from factory.physics import BodySpec, PhysicsConfig, ShapeCache, drop
+from factory.rng import derive_rng
+
+
+def scene_bodies(targets, distractors, n_targets: int, n_distractors: int, *, rng: np.random.Generator) -> list[BodySpec]:
+    bodies = []
+    for index in rng.integers(len(targets), size=n_targets):
+        model = targets[index]
+        bodies.append(BodySpec((model.obj_id, -1), model.vertices, model.faces, is_target=True))
+    for index in rng.choice(len(distractors), size=n_distractors, replace=False):
+        model = distractors[index]
+        scale = rng.uniform(0.06, 0.15) / model.info.diameter
+        bodies.append(BodySpec((model.obj_id, -1), model.vertices, model.faces, scale=scale, is_target=False))
+    return bodies
+
+
+def run_case(targets, distractors, n_targets: int, n_distractors: int, cfg: PhysicsConfig, n_scenes: int) -> None:
+    warm_cache = ShapeCache()
+    cold_s, warm_s, geometry_s, steps, summaries = [], [], [], [], []
+    for scene in range(n_scenes):
+        bodies = scene_bodies(targets, distractors, n_targets, n_distractors,
+                              rng=derive_rng(0, "bench-physics-scene", n_targets, n_distractors, scene))
+        cold_cache = ShapeCache()
+        start = time.perf_counter()
+        for body in bodies:
+            cold_cache.geometry(body, cfg)
+        geometry_s.append(time.perf_counter() - start)
+        for body in bodies:
+            warm_cache.geometry(body, cfg)
+
+        seed = derive_rng(0, "bench-physics-drop", n_targets, n_distractors, scene).bit_generator.state
+        start = time.perf_counter()
+        cold = drop(bodies, cfg, rng=_generator(seed), cache=ShapeCache())
+        cold_s.append(time.perf_counter() - start)
+        runs_before = warm_cache.hull_builds + warm_cache.vhacd_runs
+        start = time.perf_counter()
+        warm = drop(bodies, cfg, rng=_generator(seed), cache=warm_cache)
+        warm_s.append(time.perf_counter() - start)
+        assert warm_cache.hull_builds + warm_cache.vhacd_runs == runs_before, "warm cache recomputed geometry"
+        assert np.array_equal(cold.poses, warm.poses), "cache changed the result"
+        steps.append(warm.steps)
+        summaries.append(warm.summary())
+    cold_med, warm_med = float(np.median(cold_s)), float(np.median(warm_s))
+    label = f"{n_targets} targets + {n_distractors} distractors, collision={cfg.collision}"
+    print(f"{label}: cold cache {cold_med:.2f} s/scene (baseline) | warm cache {warm_med:.2f} s/scene "
+          f"(min {min(warm_s):.2f}, max {max(warm_s):.2f}) | cold/warm {cold_med / warm_med:.2f}x | "
+          f"target < 2 s: {'met' if warm_med < 2.0 else 'MISSED'} (median of {n_scenes} scenes)", flush=True)
+    print(f"    geometry from meshes {np.median(geometry_s):.2f} s/scene; simulation "
+          f"{1000 * sum(warm_s) / sum(steps):.2f} ms/step, median {int(np.median(steps))} steps", flush=True)
+    for line in summaries:
+        print(f"    {line}", flush=True)
+
+
+def _generator(state: dict) -> np.random.Generator:
+    generator = np.random.Generator(np.random.PCG64())
+    generator.bit_generator.state = state
+    return generator
+
+
+def main() -> None:
+    start = time.perf_counter()
+    targets = household_objects()
+    distractors = distractor_objects(n_random_urdfs=10)
+    print(f"loaded {len(targets)} targets, {len(distractors)} distractors in {time.perf_counter() - start:.1f} s", flush=True)
+    run_case(targets, distractors, 7, 6, PhysicsConfig(), 5)
+    run_case(targets, distractors, 20, 10, PhysicsConfig(), 5)
+    run_case(targets, distractors, 7, 6, PhysicsConfig(collision="vhacd"), 2)
+
+
+if __name__ == "__main__":
+    main()
