@@ -16,6 +16,7 @@ import contextlib
 import hashlib
 import os
 import shutil
+import sys
 import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -298,7 +299,6 @@ def _mass_and_hull(body: BodySpec, hull_tolerance: float) -> CollisionGeometry:
 @contextlib.contextmanager
 def _stdout_to(path: str):
     """Send the process's C-level stdout (VHACD's progress printout) to ``path`` meanwhile."""
-    import sys
     sys.stdout.flush()
     saved = os.dup(1)
     try:

@@ -50,7 +50,7 @@ def hull_depth(points: np.ndarray, hull_points: np.ndarray) -> float:
     return float(max(0.0, -inside.min()))
 
 
-def check_settled_scene(bodies, cfg, result, sim=None):
+def check_settled_scene(bodies, cfg, result):
     """Independent checks on the posed input vertices: inside the box, above the floor,
     no pair of kept bodies deeper into each other than a few millimetres."""
     half = 0.5 * np.asarray(cfg.box_size)
