@@ -89,25 +89,6 @@ def memory_over_shard(tmp: Path) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def driver_overhead() -> float:
-    import ray
-
-    from jobs.generate import run_tasks
-
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
-    try:
-        noop = ray.remote(lambda i: {"i": i})
-        run_tasks(ray, noop, [(i,) for i in range(20)], max_in_flight=4, desc="warm-up", unit="task",
-                  on_result=lambda r, b: None, heartbeat=lambda: None)
-        n = 200
-        start = time.perf_counter()
-        run_tasks(ray, noop, [(i,) for i in range(n)], max_in_flight=4, desc="no-op tasks", unit="task",
-                  on_result=lambda r, b: None, heartbeat=lambda: None)
-        return (time.perf_counter() - start) / n
-    finally:
-        ray.shutdown()
-
-
 def main() -> None:
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
@@ -132,5 +113,6 @@ def main() -> None:
               f"{memory['seconds']:.0f} s")
         shown = ", ".join(f"{count}: {mb:.0f}" for count, mb in samples[:: max(1, len(samples) // 8)])
         print(f"  peak RSS (MB) after N frames: {shown}; last {samples[-1][1]:.0f} MB (target flat, < 2048)")
-        overhead = driver_overhead()
+        from jobs.generate import task_overhead_seconds
+        overhead = task_overhead_seconds(200)
         print(f"\ndriver overhead: {overhead * 1000:.1f} ms per task (no-op tasks through the same bounded ray.wait loop)")

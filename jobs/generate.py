@@ -264,6 +264,25 @@ def run_tasks(ray, remote_fn, arg_lists: list[tuple], *, max_in_flight: int, des
     return results
 
 
+def _noop(index: int) -> dict:
+    return {"index": index}
+
+
+def task_overhead_seconds(n_tasks: int, num_cpus: int = 2) -> float:
+    """Driver overhead per task of the bounded submit loop, measured with no-op tasks (make bench)."""
+    ray = _start_ray(ClusterConfig(num_cpus=num_cpus), Location("."))
+    try:
+        noop = ray.remote(_noop)
+        quiet = dict(on_result=lambda r, bar: None, heartbeat=lambda: None)
+        run_tasks(ray, noop, [(i,) for i in range(20)], max_in_flight=2 * num_cpus, desc="warm-up", unit="task", **quiet)
+        start = time.perf_counter()
+        run_tasks(ray, noop, [(i,) for i in range(n_tasks)], max_in_flight=2 * num_cpus, desc="no-op tasks",
+                  unit="task", **quiet)
+        return (time.perf_counter() - start) / n_tasks
+    finally:
+        ray.shutdown()
+
+
 def generate(settings: Settings, cluster: ClusterConfig) -> dict:
     """Run (or resume) a whole generation; returns the summary. Raises JobFailed if any shard failed."""
     store = RunStore(settings.run_dir)
