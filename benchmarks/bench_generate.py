@@ -98,6 +98,9 @@ def main() -> None:
         fps2 = two["frames_this_run"] / two["seconds"]
         print(f"\nshards stage, {two['frames_this_run']} frames at 640 x 480 ({VIEWS} views per scene, 7 + 6 objects):")
         print(f"  1 worker: {fps1:.2f} frames/s   2 workers: {fps2:.2f} frames/s   scaling {fps2 / fps1:.2f}x (target >= 1.8x)")
+        sums = {name: [json.loads((tmp / name / "shards" / f"{i:06d}.commit.json").read_text())["checksums"]
+                       for i in range(4)] for name in ("one", "two")}
+        print(f"  1-worker and 2-worker runs byte-identical (all array checksums): {sums['one'] == sums['two']}")
         records = [json.loads(p.read_text()) for p in (tmp / "two" / "shards").glob("*.commit.json")]
         write = sum(r["timings"]["write"] for r in records)
         total = sum(r["timings"]["total"] for r in records)
