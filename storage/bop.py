@@ -59,7 +59,7 @@ from storage.images import decode_image, encode_image
 from storage.location import Location
 from storage.meshes import ply_bytes, split_uv_seams
 from storage.objects_store import StoredObject
-from storage.runstore import config_diff
+from storage.runstore import config_diff, pid_alive
 from storage.shards import ShardReader
 
 DEFAULT_SPLIT = "train_pbr"
@@ -575,7 +575,7 @@ class ExportLock:
                     held = json.loads(self.path.read_text())
                 except (OSError, json.JSONDecodeError):
                     held = {}
-                if held.get("host") == me["host"] and not _pid_alive(int(held.get("pid", -1))):
+                if held.get("host") == me["host"] and not pid_alive(int(held.get("pid", -1))):
                     self.path.unlink(missing_ok=True)
                     continue
                 raise RuntimeError(f"{self.path.parent} is being exported by pid {held.get('pid')} on "
@@ -588,18 +588,6 @@ class ExportLock:
 
     def __exit__(self, *exc):
         self.path.unlink(missing_ok=True)
-
-
-def _pid_alive(pid: int) -> bool:
-    if pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def utc_date(text: str) -> str:

@@ -48,7 +48,10 @@ def config_diff(old: Any, new: Any, prefix: str = "") -> list[str]:
     return [] if old == new else [f"{prefix}: {json.dumps(old)} -> {json.dumps(new)}"]
 
 
-def _pid_alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
+    """Is process ``pid`` alive on this host? (Locks of dead processes on this host are stale.)"""
+    if pid <= 0:
+        return False
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -122,7 +125,7 @@ class RunStore:
 
     def _lock_live(self, held: dict) -> bool:
         if held.get("host") == socket.gethostname():
-            return held.get("pid") != os.getpid() and _pid_alive(int(held.get("pid", -1)))
+            return held.get("pid") != os.getpid() and pid_alive(int(held.get("pid", -1)))
         return time.time() - float(held.get("heartbeat", 0)) < LOCK_STALE_SECONDS
 
     def heartbeat(self, lock: dict) -> None:
