@@ -39,15 +39,5 @@ def visible_pixels(ys: np.ndarray, xs: np.ndarray, depth_obj: np.ndarray, depth_
     return (depth_obj * scale - depth_scene * scale <= delta) | (depth_scene <= 0)
 
 
-def visible_mask(silhouette: np.ndarray, depth_obj: np.ndarray, depth_scene: np.ndarray, K: np.ndarray,
-                 delta: float) -> np.ndarray:
-    """``visible_pixels`` on whole images: (H, W) silhouette and depths -> (H, W) bool."""
-    ys, xs = np.nonzero(silhouette)
-    out = np.zeros_like(silhouette, dtype=bool)
-    ok = visible_pixels(ys, xs, depth_obj[ys, xs], depth_scene[ys, xs], K, delta)
-    out[ys[ok], xs[ok]] = True
-    return out
-
-
 def visib_fraction(px_count_visib: int, px_count_all: int) -> float:
     return float(px_count_visib) / float(px_count_all) if px_count_all > 0 else 0.0
