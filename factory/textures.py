@@ -63,24 +63,51 @@ def pattern_texture(kind: str, *, rng: np.random.Generator, size: int = 256) -> 
 
 def label_texture(title: str, *, rng: np.random.Generator, size: int = 512) -> np.ndarray:
     """A product label in the UV atlas of ``factory.objects.shapes``: the side panel fills the
-    top three quarters (front and back halves), the caps the bottom quarter."""
+    top three quarters, the caps the bottom quarter.
+
+    Front and back differ on purpose (logo and title in front; barcode, nutrition table and a
+    different tint at the back; a seam stripe between them; unlike caps), so no rotation of the
+    object looks the same: a pose estimator trained on it faces no hidden symmetry.
+    """
     base = np.array(_color(rng, 40, 230), np.float32)
     img = np.empty((size, size, 3), np.uint8)
     img[:] = base.astype(np.uint8)
     side_h = int(size * 0.75)
-    for _ in range(int(rng.integers(2, 5))):  # horizontal bands
+    half = size // 2
+    img[:side_h, half:] = np.clip(base * 0.6 + np.array(_color(rng), np.float32) * 0.4, 0, 255).astype(np.uint8)
+    for _ in range(int(rng.integers(2, 4))):  # bands around the front only
         y0 = int(rng.integers(0, side_h - 20))
-        cv2.rectangle(img, (0, y0), (size, y0 + int(rng.integers(6, 40))), _color(rng), -1)
-    for _ in range(int(rng.integers(3, 7))):  # blocks
+        cv2.rectangle(img, (0, y0), (half, y0 + int(rng.integers(6, 30))), _color(rng), -1)
+    for _ in range(int(rng.integers(3, 6))):  # blocks anywhere on the side
         x0, y0 = int(rng.integers(0, size - 40)), int(rng.integers(0, side_h - 40))
-        cv2.rectangle(img, (x0, y0), (x0 + int(rng.integers(15, 90)), y0 + int(rng.integers(15, 90))), _color(rng), -1)
-    for half in (0, 1):  # a logo disc and the title on front and back
-        cx = size // 4 + half * size // 2
-        cv2.circle(img, (cx, side_h // 3), int(rng.integers(20, 50)), _color(rng), -1)
-        ink = (255, 255, 255) if base.mean() < 128 else (10, 10, 10)
-        scale = min(1.6, 0.9 * (size / 2) / (24 * max(len(title), 1)))
-        (tw, th), _ = cv2.getTextSize(title, cv2.FONT_HERSHEY_DUPLEX, scale, 2)
-        cv2.putText(img, title, (cx - tw // 2, int(side_h * 0.62) + th // 2), cv2.FONT_HERSHEY_DUPLEX, scale, ink, 2, cv2.LINE_AA)
-        cv2.putText(img, f"{int(rng.integers(100, 999))}g", (cx - 20, int(side_h * 0.85)), cv2.FONT_HERSHEY_SIMPLEX, 0.7, ink, 1, cv2.LINE_AA)
-    img[side_h:, :] = pattern_texture("stripes", rng=rng, size=size)[: size - side_h]
+        cv2.rectangle(img, (x0, y0), (x0 + int(rng.integers(15, 70)), y0 + int(rng.integers(15, 70))), _color(rng), -1)
+    ink = (255, 255, 255) if base.mean() < 128 else (10, 10, 10)
+    # front: logo disc and the title
+    cx = size // 4
+    cv2.circle(img, (cx, side_h // 3), int(rng.integers(25, 50)), _color(rng), -1)
+    scale = min(1.6, 0.9 * half / (24 * max(len(title), 1)))
+    (tw, th), _ = cv2.getTextSize(title, cv2.FONT_HERSHEY_DUPLEX, scale, 2)
+    cv2.putText(img, title, (cx - tw // 2, int(side_h * 0.62) + th // 2), cv2.FONT_HERSHEY_DUPLEX, scale, ink, 2, cv2.LINE_AA)
+    cv2.putText(img, f"{int(rng.integers(100, 999))}g", (cx - 20, int(side_h * 0.85)), cv2.FONT_HERSHEY_SIMPLEX, 0.7,
+                ink, 1, cv2.LINE_AA)
+    # back: a nutrition table high up and a barcode low down
+    x0, y0 = half + size // 16, side_h // 10
+    table_w, rows = size // 4, 6
+    cv2.rectangle(img, (x0, y0), (x0 + table_w, y0 + rows * 14), (250, 250, 250), -1)
+    for r in range(rows + 1):
+        cv2.line(img, (x0, y0 + r * 14), (x0 + table_w, y0 + r * 14), (20, 20, 20), 1)
+    cv2.putText(img, title[:8].lower(), (x0, y0 + rows * 14 + 22), cv2.FONT_HERSHEY_SIMPLEX, 0.5, ink, 1, cv2.LINE_AA)
+    bx, by = half + size // 5, int(side_h * 0.7)
+    cv2.rectangle(img, (bx - 6, by - 6), (bx + 86, by + 46), (255, 255, 255), -1)
+    x = bx
+    for width in rng.integers(1, 4, size=30):
+        cv2.rectangle(img, (x, by), (x + int(width) - 1, by + 40), (0, 0, 0), -1)
+        x += int(width) + int(rng.integers(1, 3))
+    cv2.rectangle(img, (half - 6, 0), (half + 6, side_h), _color(rng), -1)  # seam stripes
+    cv2.rectangle(img, (0, 0), (10, side_h), _color(rng), -1)
+    # caps: a pattern underneath, a plain lid with a mark on top (atlas: bottom [0, .25]^2, top [.5, .75] x [0, .25])
+    cap = size - side_h
+    img[side_h:, : size // 2] = pattern_texture("checker", rng=rng, size=size)[:cap, : size // 2]
+    img[side_h:, size // 2:] = np.array(_color(rng), np.uint8)
+    cv2.circle(img, (int(size * 0.56), side_h + cap // 3), cap // 6, _color(rng), -1)
     return img
