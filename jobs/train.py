@@ -97,13 +97,28 @@ def _subset(refs: list, cap: int, seed: int, stage: str) -> list:
     return [refs[i] for i in keep]
 
 
+def _progress(what: str, every_s: float = 10.0):
+    """A ``progress(done, total)`` callback logging at most every ``every_s`` seconds and at the end."""
+    start = last = time.perf_counter()
+
+    def report(done: int, total: int) -> None:
+        nonlocal last
+        now = time.perf_counter()
+        if (done == total and now - start > 1.0) or now - last >= every_s:
+            last = now
+            log.info("%s: %d/%d (%.0f s)", what, done, total, now - start)
+
+    return report
+
+
 def _worker_init(_):
     torch.set_num_threads(1)
 
 
-def _loader(dataset, batch_size: int, num_workers: int, sampler=None, drop_last: bool = False, seed: int = 0):
+def _loader(dataset, batch_size: int, num_workers: int, sampler=None, drop_last: bool = False, seed: int = 0,
+            pin: bool = False):
     return torch.utils.data.DataLoader(dataset, batch_size=batch_size, sampler=sampler, shuffle=False,
-                                       num_workers=num_workers, drop_last=drop_last,
+                                       num_workers=num_workers, drop_last=drop_last, pin_memory=pin,
                                        worker_init_fn=_worker_init if num_workers else None,
                                        generator=torch.Generator().manual_seed(seed),
                                        persistent_workers=False)
@@ -154,7 +169,7 @@ def run_training(data: str, source: FrameSource, config: TrainConfig, out_dir: s
     ckpt_dir = out / "checkpoints"
     ckpt_dir.mkdir(parents=True, exist_ok=True)
     o = config.optim
-    refs = index_crops(source, config.crop)
+    refs = index_crops(source, config.crop, progress=_progress("indexing frames"))
     if not refs:
         raise JobFailed(f"{data}: no instance qualifies for a crop (check crop.min_visib_fract / min_px_visib)")
     try:
@@ -163,8 +178,8 @@ def run_training(data: str, source: FrameSource, config: TrainConfig, out_dir: s
         raise JobFailed(f"{data}: {exc}") from None
     splits["train"] = _subset(splits["train"], o.max_train_crops, config.seed, "train-subset")
     splits["test"] = _subset(splits["test"], config.eval.max_crops, config.seed, "test-subset")
-    if not splits["train"] or not splits["test"]:
-        raise JobFailed(f"{data}: empty split (train {len(splits['train'])}, test {len(splits['test'])} crops)")
+    if len(splits["train"]) < 2 or not splits["test"]:
+        raise JobFailed(f"{data}: too few crops (train {len(splits['train'])}, test {len(splits['test'])})")
     log.info("crops: %d train, %d val, %d test (scenes split %d/%d/%d)", len(splits["train"]), len(splits["val"]),
              len(splits["test"]), *(len({r.scene for r in splits[k]}) for k in ("train", "val", "test")))
     datasets = {name: CropDataset(source, refs_, config.crop, config.augment if name == "train" else None,
@@ -172,7 +187,7 @@ def run_training(data: str, source: FrameSource, config: TrainConfig, out_dir: s
     if config.cache:
         start = time.perf_counter()
         for name, ds in datasets.items():
-            ds.precompute()
+            ds.precompute(progress=_progress(f"extracting {name} crops"))
         log.info("extracted %d crops in %.1f s", sum(len(d) for d in datasets.values()), time.perf_counter() - start)
 
     torch.manual_seed(config.seed)
@@ -202,7 +217,7 @@ def run_training(data: str, source: FrameSource, config: TrainConfig, out_dir: s
         start = time.perf_counter()
         sampler = EpochSampler(n_train, seed=config.seed, epoch=epoch)
         loader = _loader(datasets["train"], o.batch_size, o.num_workers, sampler=sampler,
-                         drop_last=n_train > o.batch_size, seed=config.seed + epoch)
+                         drop_last=n_train > o.batch_size, seed=config.seed + epoch, pin=device.type == "cuda")
         lr = optimizer.param_groups[0]["lr"]
         train_losses = train_epoch(model, loader, optimizer, config.loss, device, grad_clip=o.grad_clip)
         scheduler.step()

@@ -1,5 +1,6 @@
-# The CPU default: 64 px crops, a 0.5 M-parameter U-Net, at most 4000 training crops.
-# Measured on 2 shared cores: about 0.25-0.35 s per step of 32 crops (see benchmarks/bench_train.py).
+# The CPU default: 64 px crops, a 1.5 M-parameter U-Net with a Pix2Pose-style fully connected
+# bottleneck, at most 1200 training crops x 40 epochs (<= 1500 steps of 32). On the demo run
+# (971 training crops) it takes about 10 min on 2 cores when the machine is otherwise idle.
 seed: 0
 cache: true
 crop:
@@ -14,17 +15,20 @@ augment:
 model:
   base_channels: 16
   depth: 3
+  coord_channels: true
+  global_latent: 256
 loss:
   fg_weight: 3.0
   bg_weight: 1.0
   mask_weight: 1.0
   error_weight: 1.0
+  spread_weight: 0.5   # against shrunk (blurred) coordinates, which put PnP's depth too close
 optim:
-  epochs: 12
+  epochs: 40
   batch_size: 32
   lr: 0.002
-  lr_gamma: 0.85
-  max_train_crops: 4000
+  lr_gamma: 0.95
+  max_train_crops: 1200
   num_workers: 0
 split:
   val_fraction: 0.1

@@ -1,6 +1,6 @@
-# A bigger config for one GPU: Pix2Pose's 128 px crops, a wider and deeper U-Net, all crops.
-# Plain crops are cached in host memory (about 270 kB per crop at 128 px: 30 k crops ~ 8 GB);
-# set train.cache=false to read frames per sample instead (slower, no memory bound).
+# A bigger config for one GPU: Pix2Pose's 128 px crops, a wider and deeper U-Net, all crops,
+# 4 DataLoader workers. Plain crops are cached in host memory (about 260 kB per crop at
+# 128 px: 30 k crops ~ 8 GB); train.cache=false reads frames per sample instead.
 seed: 0
 cache: true
 crop:
@@ -15,13 +15,17 @@ augment:
 model:
   base_channels: 32
   depth: 4
+  coord_channels: true
+  global_latent: 512
+loss:
+  spread_weight: 0.5
 optim:
   epochs: 60
   batch_size: 64
   lr: 0.001
   lr_gamma: 0.96
   max_train_crops: 0
-  num_workers: 8
+  num_workers: 4
 eval:
   max_crops: 0
   n_panels: 8

@@ -9,7 +9,10 @@ composes into ``A``, so crop pixels always map back onto the full image exactly.
 
 Targets: ``xyz`` holds the canonical-model coordinate seen at each crop pixel, normalised per
 object to [0, 1] by the object's bbox minimum and size (the thesis' Eq. 4.2 colouring),
-``mask`` the visible silhouette of the instance.
+``mask`` the visible silhouette of the instance. Both are point-sampled at crop pixel centres
+(``sample_surface``), so a target reprojects with the GT pose onto its own crop pixel to a
+small fraction of a pixel (for rigid instances: the xyz of a deformed variant is canonical,
+its pose is the variant's).
 """
 from dataclasses import dataclass, replace
 
@@ -51,7 +54,8 @@ class Crop:
     """One training/evaluation sample.
 
     rgb : (N, N, 3) uint8.  xyz : (N, N, 3) float32 normalised canonical coordinates in [0, 1],
-    0 where ``mask`` is False.  mask : (N, N) bool, visible silhouette.
+    0 where ``mask`` is False.  mask : (N, N) bool, visible silhouette (eroded by under one
+    source pixel, see ``sample_surface``).
     crop_to_image : (2, 3) float64, crop pixel (u, v, 1) -> full-image pixel (x, y).
     K : (3, 3) float64.  T_m2c : (4, 4) float64, metres, model (the variant's frame) -> camera.
     """

@@ -168,14 +168,19 @@ class CropRef:
     scene: str
 
 
-def index_crops(source: FrameSource, config: CropConfig) -> list[CropRef]:
-    """Every instance of every frame that qualifies (see ``crops.qualifies``), in frame order."""
+def index_crops(source: FrameSource, config: CropConfig,
+                progress: Optional[Callable[[int, int], None]] = None) -> list[CropRef]:
+    """Every instance of every frame that qualifies (see ``crops.qualifies``), in frame order.
+    ``progress(done, total)`` is called after each frame."""
     refs = []
-    for index in range(len(source)):
+    n = len(source)
+    for index in range(n):
         scene = repr(source.scene_key(index))
         for inst in source.instances(index):
             if inst.obj_id in source.objects and qualifies(inst, config):
                 refs.append(CropRef(index, int(inst.instance_id), int(inst.obj_id), int(inst.variant_id), scene))
+        if progress is not None:
+            progress(index + 1, n)
     return refs
 
 

@@ -20,9 +20,10 @@ class LossConfig:
     bg_weight: float = 1.0
     mask_weight: float = 1.0
     error_weight: float = 1.0
+    spread_weight: float = 0.0
 
     def __post_init__(self):
-        for name in ("fg_weight", "bg_weight", "mask_weight", "error_weight"):
+        for name in ("fg_weight", "bg_weight", "mask_weight", "error_weight", "spread_weight"):
             require(getattr(self, name) >= 0, name, f"{getattr(self, name)} must be >= 0")
         require(self.fg_weight > 0, "fg_weight", "must be > 0 (nothing would train the coordinates)")
 
@@ -59,4 +60,24 @@ def pix2pose_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
     l_err = F.mse_loss(out["error"], chosen.detach().clamp(max=1.0))
     l_mask = F.binary_cross_entropy_with_logits(out["mask_logit"], mask)
     total = l_xyz + config.mask_weight * l_mask + config.error_weight * l_err
-    return total, {"xyz": l_xyz.detach(), "mask": l_mask.detach(), "error": l_err.detach(), "best_sym": best.detach()}
+    parts = {"xyz": l_xyz.detach(), "mask": l_mask.detach(), "error": l_err.detach(), "best_sym": best.detach()}
+    if config.spread_weight > 0:
+        target = symmetric_targets(batch["xyz"], mask, batch["sym_A"], batch["sym_b"])
+        target = target[torch.arange(len(best), device=best.device), best]
+        l_spread = spread_loss(out["xyz"], target, mask)
+        total = total + config.spread_weight * l_spread
+        parts["spread"] = l_spread.detach()
+    return total, parts
+
+
+def spread_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean |std_fg(pred) - std_fg(target)| per sample and channel: penalises predictions that
+    shrink towards the mean coordinate (what L1 does under uncertainty), which would bias PnP's
+    depth (a shrunk point cloud is placed too close to the camera)."""
+    n = mask.sum(dim=(2, 3)).clamp(min=1.0)
+
+    def std(x):
+        mean = (x * mask).sum(dim=(2, 3)) / n
+        return (((x - mean[..., None, None]) ** 2 * mask).sum(dim=(2, 3)) / n + 1e-6).sqrt()
+
+    return (std(pred) - std(target)).abs().mean()

@@ -1,9 +1,15 @@
 """A small Pix2Pose-style encoder-decoder: crop -> normalised xyz, foreground mask, error map.
 
 Pix2Pose (Park et al., thesis §3.3) regresses per pixel the object coordinate (coloured as
-RGB, Eq. 4.2) and an estimate of its own error, used as a confidence. This is a compact
-U-Net of the same shape (strided-conv encoder, upsampling decoder with skip connections)
-sized for CPU training at 64 px; ``base_channels`` and ``depth`` scale it for a GPU.
+RGB, Eq. 4.2) and an estimate of its own error, used as a confidence; its generator is an
+encoder, a fully connected bottleneck and a decoder with skip connections. This is a compact
+U-Net of the same shape, sized for CPU training at 64 px (``base_channels`` and ``depth``
+scale it for a GPU), with two cheap aids:
+
+- coordinate channels: the crop-pixel position (u, v in [-1, 1]) is fed with the image, so a
+  convolution can tell where in the crop it is (coordinates depend on it);
+- global context: the bottleneck, pooled to 4 x 4, goes through a fully connected layer (the
+  Pix2Pose bottleneck) whose output is added back, so every pixel sees the whole object.
 """
 from dataclasses import dataclass
 
@@ -17,14 +23,19 @@ from factory.config import require
 @dataclass
 class ModelConfig:
     """base_channels : width of the first level (doubled per level, capped at 8x).
-    depth : number of stride-2 levels (the crop side must be divisible by 2**depth)."""
+    depth : number of stride-2 levels (the crop side must be divisible by 2**depth).
+    coord_channels : feed the crop-pixel position as 2 extra input channels.
+    global_latent : width of the fully connected bottleneck (0 = none)."""
 
     base_channels: int = 16
     depth: int = 3
+    coord_channels: bool = True
+    global_latent: int = 256
 
     def __post_init__(self):
         require(4 <= self.base_channels <= 256, "base_channels", f"{self.base_channels} is outside 4..256")
         require(1 <= self.depth <= 6, "depth", f"{self.depth} is outside 1..6")
+        require(0 <= self.global_latent <= 4096, "global_latent", f"{self.global_latent} is outside 0..4096")
 
 
 def _block(c_in: int, c_out: int, stride: int = 1) -> nn.Sequential:
@@ -32,6 +43,22 @@ def _block(c_in: int, c_out: int, stride: int = 1) -> nn.Sequential:
         nn.Conv2d(c_in, c_out, 3, stride=stride, padding=1, bias=False), nn.BatchNorm2d(c_out), nn.ReLU(inplace=True),
         nn.Conv2d(c_out, c_out, 3, padding=1, bias=False), nn.BatchNorm2d(c_out), nn.ReLU(inplace=True),
     )
+
+
+class GlobalContext(nn.Module):
+    """(B, C, h, w) -> the same plus a broadcast of FC(FC(pool_4x4(x))) (Pix2Pose's bottleneck)."""
+
+    GRID = 4
+
+    def __init__(self, channels: int, latent: int):
+        super().__init__()
+        n = channels * self.GRID * self.GRID
+        self.fc = nn.Sequential(nn.Flatten(), nn.Linear(n, latent), nn.ReLU(inplace=True), nn.Linear(latent, n))
+        self.channels = channels
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        g = self.fc(F.adaptive_avg_pool2d(x, self.GRID)).view(x.shape[0], self.channels, self.GRID, self.GRID)
+        return F.relu(x + F.interpolate(g, size=x.shape[-2:], mode="bilinear", align_corners=False))
 
 
 class Pix2PoseNet(nn.Module):
@@ -49,20 +76,29 @@ class Pix2PoseNet(nn.Module):
         c = config.base_channels
         widths = [min(c * 2 ** i, 8 * c) for i in range(config.depth + 1)]
         self.factor = 2 ** config.depth
-        self.stem = _block(3, widths[0])
+        self.coord_channels = config.coord_channels
+        self.stem = _block(3 + (2 if config.coord_channels else 0), widths[0])
         self.down = nn.ModuleList(_block(widths[i], widths[i + 1], stride=2) for i in range(config.depth))
+        self.context = GlobalContext(widths[-1], config.global_latent) if config.global_latent else nn.Identity()
         self.up = nn.ModuleList(_block(widths[i + 1] + widths[i], widths[i]) for i in reversed(range(config.depth)))
         self.head = nn.Conv2d(widths[0], 5, 1)
 
     def forward(self, rgb: torch.Tensor) -> dict[str, torch.Tensor]:
         if rgb.shape[-1] % self.factor or rgb.shape[-2] % self.factor:
             raise ValueError(f"crop side {tuple(rgb.shape[-2:])} is not divisible by {self.factor}")
-        x = self.stem((rgb - self.MEAN) / self.STD)
+        x = (rgb - self.MEAN) / self.STD
+        if self.coord_channels:
+            b, _, h, w = rgb.shape
+            v = torch.linspace(-1, 1, h, device=rgb.device, dtype=rgb.dtype).view(1, 1, h, 1).expand(b, 1, h, w)
+            u = torch.linspace(-1, 1, w, device=rgb.device, dtype=rgb.dtype).view(1, 1, 1, w).expand(b, 1, h, w)
+            x = torch.cat([x, u, v], dim=1)
+        x = self.stem(x)
         skips = [x]
         for down in self.down:
             x = down(x)
             skips.append(x)
         skips.pop()
+        x = self.context(x)
         for up in self.up:
             x = F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=False)
             x = up(torch.cat([x, skips.pop()], dim=1))

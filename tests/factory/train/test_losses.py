@@ -81,3 +81,23 @@ def test_model_shapes_and_ranges():
     assert 0 <= float(out["xyz"].min()) and float(out["xyz"].max()) <= 1
     with pytest.raises(ValueError, match="divisible"):
         model(torch.rand(1, 3, 36, 36))
+
+
+def test_spread_loss_penalises_shrunk_coordinates():
+    from factory.train.losses import spread_loss
+    torch.manual_seed(0)
+    target = torch.rand(2, 3, 8, 8)
+    mask = torch.ones(2, 1, 8, 8)
+    mean = target.mean(dim=(2, 3), keepdim=True)
+    shrunk = mean + 0.3 * (target - mean)
+    assert float(spread_loss(target, target, mask)) == pytest.approx(0.0, abs=1e-5)
+    assert float(spread_loss(shrunk, target, mask)) > 0.1
+    assert float(spread_loss(1.0 - target, target, mask)) == pytest.approx(0.0, abs=1e-5)  # spread, not values
+
+
+@pytest.mark.parametrize("coord, latent", [(False, 0), (True, 0), (False, 64)])
+def test_model_variants_run(coord, latent):
+    model = Pix2PoseNet(ModelConfig(base_channels=4, depth=2, coord_channels=coord, global_latent=latent))
+    out = model(torch.rand(2, 3, 16, 16))
+    out["xyz"].mean().backward()
+    assert out["xyz"].shape == (2, 3, 16, 16)
