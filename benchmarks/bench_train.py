@@ -38,7 +38,7 @@ def _step_time(model_config: ModelConfig, size: int, batch: int, repeats: int = 
 def main() -> None:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     default = _step_time(ModelConfig(), 64, 32)
-    baseline = _step_time(ModelConfig(base_channels=32, depth=4), 128, 32, repeats=3)
+    baseline = _step_time(ModelConfig(base_channels=32, depth=4, global_latent=512), 128, 32, repeats=3)
     print(f"CPU default step {default:.3f} s vs GPU config on this CPU {baseline:.3f} s ({baseline / default:.1f}x)")
     print(f"  -> the CPU default (<= 1200 crops x 40 epochs = 1500 steps): about {default * 1500 / 60:.1f} min of steps")
     from tests.factory.train.synthetic import SyntheticSource

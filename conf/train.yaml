@@ -9,3 +9,4 @@ defaults:
 data: ???
 out_dir: ???
 device: auto   # auto: cuda when torch sees one, else cpu
+keep_checkpoints: 2   # per-epoch copies kept besides checkpoints/last.pt

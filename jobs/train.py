@@ -50,6 +50,7 @@ class TrainJob:
     data: str = MISSING
     out_dir: str = MISSING
     device: str = "auto"
+    keep_checkpoints: int = 2
     train: TrainConfig = field(default_factory=TrainConfig)
 
 
@@ -163,8 +164,13 @@ def write_figures(out_dir: Path, records: list[dict], samples: list[dict], names
     return written
 
 
-def run_training(data: str, source: FrameSource, config: TrainConfig, out_dir: str, device: torch.device) -> dict:
-    """Train (or resume) and evaluate; returns the metrics written to ``out_dir/metrics.json``."""
+def run_training(data: str, source: FrameSource, config: TrainConfig, out_dir: str, device: torch.device, *,
+                 keep_checkpoints: int = 2) -> dict:
+    """Train (or resume) and evaluate; returns the metrics written to ``out_dir/metrics.json``.
+
+    ``checkpoints/last.pt`` is rewritten after every epoch; of the per-epoch copies
+    ``epoch_NNN.pt`` the newest ``keep_checkpoints`` are kept (0: none).
+    """
     out = Path(out_dir)
     ckpt_dir = out / "checkpoints"
     ckpt_dir.mkdir(parents=True, exist_ok=True)
@@ -232,7 +238,10 @@ def run_training(data: str, source: FrameSource, config: TrainConfig, out_dir: s
                  "epoch": epoch + 1, "history": history, "torch_rng": torch.get_rng_state(),
                  "fingerprint": fingerprint}
         _save_checkpoint(last, state)
-        _save_checkpoint(ckpt_dir / f"epoch_{epoch + 1:03d}.pt", state)
+        if keep_checkpoints > 0:
+            _save_checkpoint(ckpt_dir / f"epoch_{epoch + 1:03d}.pt", state)
+        for old in sorted(ckpt_dir.glob("epoch_*.pt"))[:-keep_checkpoints or None]:
+            old.unlink()
     _write_json(out / "history.json", history)
 
     start = time.perf_counter()
@@ -265,8 +274,10 @@ def _fmt(value) -> str:
 def main(cfg: DictConfig) -> None:
     config = stage_config(cfg, "train", TrainConfig)
     device = resolve_device(cfg.device)
+    if cfg.keep_checkpoints < 0:
+        raise ConfigError("keep_checkpoints", f"{cfg.keep_checkpoints} must be >= 0")
     source = open_frame_source(cfg.data)
-    run_training(cfg.data, source, config, cfg.out_dir, device)
+    run_training(cfg.data, source, config, cfg.out_dir, device, keep_checkpoints=cfg.keep_checkpoints)
 
 
 if __name__ == "__main__":

@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 
 FONT = cv2.FONT_HERSHEY_SIMPLEX
-BLUE, GREEN, BLACK, GREY = (31, 119, 180), (44, 160, 44), (0, 0, 0), (200, 200, 200)
+BLUE, GREEN, BLACK, GREY = (31, 119, 180), (44, 160, 44), (0, 0, 0), (150, 150, 150)
 
 
 def _nice_ticks(lo: float, hi: float, n: int = 6) -> np.ndarray:
@@ -82,7 +82,7 @@ def box_plot(groups: Mapping[str, Sequence[float]], *, title: str, ylabel: str, 
         cx = int(left + slot * (k + 0.5))
         half = int(max(4, min(40, slot * 0.3)))
         _text(img, str(label), (cx, height - bottom + 20), 0.42, anchor="center")
-        _text(img, f"n={0 if s is None else len(groups[label])}", (cx, height - bottom + 40), 0.36, GREY[:1] * 3,
+        _text(img, f"n={0 if s is None else len(groups[label])}", (cx, height - bottom + 40), 0.36, GREY,
               anchor="center")
         if s is None:
             continue

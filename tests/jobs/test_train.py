@@ -3,7 +3,6 @@ import subprocess
 import sys
 import types
 
-import numpy as np
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
@@ -42,6 +41,8 @@ def test_resume_continues_the_same_curve(source, tmp_path):
     ha = json.loads((tmp_path / "a" / "history.json").read_text())
     hb = json.loads((tmp_path / "b" / "history.json").read_text())
     assert [h["epoch"] for h in hb] == [1, 2, 3]
+    kept = sorted(p.name for p in (tmp_path / "a" / "checkpoints").glob("epoch_*.pt"))
+    assert kept == ["epoch_002.pt", "epoch_003.pt"]
     for a, b in zip(ha, hb):
         assert a["train"] == b["train"] and a["val"] == b["val"] and a["lr"] == b["lr"]
     assert ha[0]["train"]["loss"] != ha[2]["train"]["loss"]
