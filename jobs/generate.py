@@ -38,7 +38,7 @@ from jobs.common import CONF_DIR, JobFailed, entry_point, stage_config
 from storage.location import Location
 from storage.objects_store import (StoredObject, object_done, stored_object_ids, variant_chunk_done,
                                    write_canonical, write_variant_chunk)
-from storage.schema import object_commit
+from storage.schema import LOCK, object_commit
 from storage.runstore import RunConfigMismatch, RunLocked, RunStore
 from storage.shards import ShardWriter
 
@@ -82,9 +82,11 @@ class ClusterConfig:
 class StorageConfig:
     """How bytes are stored; not part of the run's identity (checksums are of decoded arrays)."""
 
-    clevel: int = 3
+    codec: str = "lz4"
+    clevel: int = 5
 
     def __post_init__(self):
+        require_choice(self.codec, "codec", ["lz4", "zstd"])
         require(1 <= self.clevel <= 9, "clevel", f"must be in [1, 9], got {self.clevel}")
 
 
@@ -198,8 +200,11 @@ class InjectedFailure(RuntimeError):
     """Raised for shards listed in ``debug.fail_shards``."""
 
 
-def shard_task(settings: Settings, shard_id: int) -> dict:
-    """Render one shard (scenes_per_shard scenes x n_views views) and commit it; failures are recorded."""
+def shard_task(settings: Settings, shard_id: int, lock: dict | None = None) -> dict:
+    """Render one shard (scenes_per_shard scenes x n_views views) and commit it; failures are recorded.
+
+    With the driver's ``lock`` the shard is committed only while that driver still holds the run:
+    a worker that outlives a killed driver leaves its shard uncommitted for the next driver to redo."""
     store = RunStore(settings.run_dir)
     state = store.shard_state(shard_id)
     if state.state == "committed":
@@ -212,7 +217,8 @@ def shard_task(settings: Settings, shard_id: int) -> dict:
         camera = settings.camera
         n_frames = settings.run.scenes_per_shard * camera.n_views
         writer = ShardWriter(store.location, shard_id, n_frames, camera.height, camera.width,
-                             attrs={"seed": settings.seed}, clevel=settings.storage.clevel)
+                             attrs={"seed": settings.seed}, codec=settings.storage.codec,
+                             clevel=settings.storage.clevel)
         timings: dict = {}
         for scene_index in range(settings.run.scenes_per_shard):
             rng = derive_rng(settings.seed, "scene", shard_id, scene_index)
@@ -220,6 +226,8 @@ def shard_task(settings: Settings, shard_id: int) -> dict:
                                                           rng=rng, shape_cache=cache, timings=timings)):
                 writer.add(frame, scene_index=scene_index, view_index=view_index)
         timings["total"] = time.perf_counter() - start
+        if lock is not None and not store.holds_lock(lock):
+            return {"shard_id": shard_id, "status": "abandoned", "n_frames": 0}
         record = writer.commit(seed=settings.seed, timings=timings, extra={"pid": os.getpid()})
         return {"shard_id": shard_id, "status": "committed", "n_frames": record["n_frames"],
                 "seconds": timings["total"], "write_seconds": record["timings"]["write"]}
@@ -329,7 +337,7 @@ def generate(settings: Settings, cluster: ClusterConfig) -> dict:
         run_tasks(ray, variants, todo, max_in_flight=in_flight, desc="variants", unit="chunk",
                   on_result=lambda r, bar: None, heartbeat=heartbeat)
         states = store.shard_states()
-        todo = [(settings_ref, s.shard_id) for s in states if s.state != "committed"]
+        todo = [(settings_ref, s.shard_id, lock) for s in states if s.state != "committed"]
         skipped = len(states) - len(todo)
         counters = {"frames": 0, "failed": 0, "start": time.perf_counter()}
 
@@ -337,6 +345,10 @@ def generate(settings: Settings, cluster: ClusterConfig) -> dict:
             if result["status"] == "failed":
                 counters["failed"] += 1
                 tqdm.write(f"shard {result['shard_id']} failed: {result['error']}")
+            elif result["status"] == "abandoned":
+                counters["failed"] += 1
+                tqdm.write(f"shard {result['shard_id']} left uncommitted: this driver no longer holds "
+                           f"{store.location.url_of(LOCK)}")
             else:
                 counters["frames"] += result["n_frames"]
             rate = counters["frames"] / max(time.perf_counter() - counters["start"], 1e-9)

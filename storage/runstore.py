@@ -128,6 +128,17 @@ class RunStore:
             return held.get("pid") != os.getpid() and pid_alive(int(held.get("pid", -1)))
         return time.time() - float(held.get("heartbeat", 0)) < LOCK_STALE_SECONDS
 
+    def holds_lock(self, lock: dict) -> bool:
+        """Whether the driver that took ``lock`` still holds it: the lock file names it and, on this
+        host, its process lives. A worker orphaned by a killed driver checks this before committing."""
+        try:
+            held = self.location.read_json(schema.LOCK)
+        except (FileNotFoundError, ValueError, OSError):
+            return False
+        if any(held.get(key) != lock[key] for key in ("host", "pid", "started")):
+            return False
+        return lock["host"] != socket.gethostname() or pid_alive(int(lock["pid"]))
+
     def heartbeat(self, lock: dict) -> None:
         lock["heartbeat"] = time.time()
         self.location.write_json(schema.LOCK, lock)

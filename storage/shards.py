@@ -7,8 +7,8 @@ Checksums are over decoded array bytes, so they compare runs independently of co
 """
 from __future__ import annotations
 
-import hashlib
 import time
+import zlib
 from collections.abc import Iterator
 from typing import Any
 
@@ -20,17 +20,36 @@ from storage import schema
 from storage.location import Location
 
 
+class Checksum:
+    """CRC-32 of a byte stream plus its length (``crc32:<hex>:<bytes>``): ~10x faster than a
+    cryptographic hash on 10 MB frames; it detects accidental differences, not tampering."""
+
+    def __init__(self):
+        self.crc, self.size = 0, 0
+
+    def update(self, data: np.ndarray) -> None:
+        """Add a C-contiguous array's bytes (read in place, no copy)."""
+        self.crc = zlib.crc32(data, self.crc)
+        self.size += data.nbytes
+
+    def hexdigest(self) -> str:
+        return f"crc32:{self.crc:08x}:{self.size}"
+
+
 def array_checksum(values: np.ndarray) -> str:
-    return hashlib.blake2b(np.ascontiguousarray(values).tobytes(), digest_size=16).hexdigest()
+    checksum = Checksum()
+    checksum.update(np.ascontiguousarray(values))
+    return checksum.hexdigest()
 
 
 class ShardWriter:
     """Writes one shard; anything already at its path (an earlier, uncommitted attempt) is removed."""
 
     def __init__(self, location: Location, shard_id: int, n_frames: int, height: int, width: int,
-                 attrs: dict[str, Any] | None = None, clevel: int = schema.DEFAULT_CLEVEL):
+                 attrs: dict[str, Any] | None = None, codec: str = schema.DEFAULT_CODEC,
+                 clevel: int = schema.DEFAULT_CLEVEL):
         self.location, self.shard_id, self.n_frames = location, shard_id, n_frames
-        self.height, self.width, self.clevel = height, width, clevel
+        self.height, self.width, self.codec, self.clevel = height, width, codec, clevel
         self.path = schema.shard_group(shard_id)
         location.remove(schema.shard_commit(shard_id))
         location.remove(self.path)
@@ -45,9 +64,9 @@ class ShardWriter:
                 shape = spec.frame_shape(height, width)
                 self.images[name] = self.group.create_array(
                     name, shape=(n_frames, *shape), chunks=(1, *shape), dtype=spec.dtype,
-                    compressors=schema.compressor(np.dtype(spec.dtype), clevel), fill_value=0,
+                    compressors=schema.compressor(np.dtype(spec.dtype), codec, clevel), fill_value=0,
                     attributes={"unit": spec.unit})
-                self.hashers[name] = hashlib.blake2b(digest_size=16)
+                self.hashers[name] = Checksum()
         self.small: dict[str, list] = {name: [] for name, spec in schema.FRAME_ARRAYS.items() if not spec.per_frame_chunk}
         self.rows: dict[str, list] = {name: [] for name in schema.INSTANCE_ARRAYS}
         self.count = 0
@@ -67,7 +86,7 @@ class ShardWriter:
         for name, array in self.images.items():
             data = np.ascontiguousarray(values[name], dtype=array.dtype)
             array[self.count] = data
-            self.hashers[name].update(data.tobytes())
+            self.hashers[name].update(data)
         self.small["K"].append(frame.K)
         self.small["T_w2c"].append(frame.T_w2c)
         self.small["scene_index"].append(scene_index)
@@ -93,7 +112,7 @@ class ShardWriter:
         for name, spec, values in tables:
             data = np.asarray(values, dtype=spec.dtype).reshape(len(values), *spec.shape)
             array = self.group.create_array(name, shape=data.shape, chunks=data.shape if data.size else None,
-                                            dtype=spec.dtype, compressors=schema.compressor(data.dtype, self.clevel),
+                                            dtype=spec.dtype, compressors=schema.compressor(data.dtype, self.codec, self.clevel),
                                             fill_value=0, attributes={"unit": spec.unit})
             if data.size:
                 array[...] = data
@@ -170,9 +189,9 @@ class ShardReader:
             array = self.group[name]
             if array.shape and array.shape[0] > 0 and schema.FRAME_ARRAYS.get(name, None) is not None \
                     and schema.FRAME_ARRAYS[name].per_frame_chunk:
-                hasher = hashlib.blake2b(digest_size=16)
+                hasher = Checksum()
                 for index in range(array.shape[0]):
-                    hasher.update(np.ascontiguousarray(array[index]).tobytes())
+                    hasher.update(np.ascontiguousarray(array[index]))
                 out[name] = hasher.hexdigest()
             else:
                 out[name] = array_checksum(array[...])

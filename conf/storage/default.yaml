@@ -1,2 +1,4 @@
-# Blosc/zstd compression level of the zarr arrays (decoded bytes, and so checksums, do not depend on it).
-clevel: 3
+# Blosc/lz4: fast writes (a worker spends little of its time compressing). Decoded bytes, and so
+# checksums, do not depend on the codec.
+codec: lz4
+clevel: 5

@@ -68,10 +68,11 @@ def test_interrupted_run_resumes_to_the_same_bytes(reference, tmp_path):
     driver = forge(run_dir, "cluster.num_cpus=1", wait=False)
     deadline = time.time() + 300
     while time.time() < deadline and not list((run_dir / "shards").glob("*.commit.json")):
-        time.sleep(0.2)
+        time.sleep(0.05)
     assert list((run_dir / "shards").glob("*.commit.json")), "no shard committed in time"
-    driver.send_signal(signal.SIGKILL)
+    driver.send_signal(signal.SIGKILL)  # its Ray worker lives on: it must not commit for a dead driver
     driver.wait()
+    time.sleep(3.0)
     partial = checksums(run_dir)
     assert len(partial) == 1
     result = forge(run_dir, check=0)

@@ -41,6 +41,22 @@ def test_second_driver_refused_and_dead_lock_taken_over(tmp_path):
     assert not store.location.exists("driver.lock")
 
 
+def test_lock_is_held_only_by_its_live_driver(tmp_path):
+    store = RunStore(str(tmp_path))
+    lock = store.acquire_lock()
+    assert store.holds_lock(lock)
+    store.heartbeat(dict(lock))  # a heartbeat keeps the holder
+    assert store.holds_lock(lock)
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    orphaned = {**lock, "pid": dead.pid}
+    store.location.write_json("driver.lock", orphaned)
+    assert not store.holds_lock(orphaned)  # its driver died: a worker must not commit for it
+    assert not store.holds_lock(lock)  # another driver's lock is in the file
+    store.location.remove("driver.lock")
+    assert not store.holds_lock(lock)
+
+
 def test_status_counts_states(tmp_path):
     store = RunStore(str(tmp_path))
     store.create_or_check({"x": 1}, seed=0, plan={"n_shards": 3}, package_version="0")
