@@ -24,6 +24,7 @@ from jobs.common import CONF_DIR, JobFailed, entry_point, stage_config
 from storage.bop import (BopExportConfig, ExportLock, clear_partials, export_shard_from, plan_export,
                          prepare_dataset, utc_date)
 from storage.runstore import RunStore
+from storage.schema import use_codec_threads
 
 
 
@@ -148,6 +149,7 @@ def export(run_dir: str, out_dir: str, config: BopExportConfig, cluster: ExportC
 def export_scene_task(run_url: str, root: str, shard_id: int, config: BopExportConfig, dataset_name: str,
                       date: str) -> dict:
     """The unit of work (a Ray task, or called in-process): one committed shard -> one scene folder."""
+    use_codec_threads(1)  # one task per core already
     return export_shard_from(run_url, Path(root), shard_id, config, dataset_name=dataset_name, date=date)
 
 

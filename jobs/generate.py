@@ -38,7 +38,7 @@ from jobs.common import CONF_DIR, JobFailed, entry_point, stage_config
 from storage.location import Location
 from storage.objects_store import (StoredObject, object_done, stored_object_ids, variant_chunk_done,
                                    write_canonical, write_variant_chunk)
-from storage.schema import LOCK, object_commit
+from storage.schema import LOCK, object_commit, use_codec_threads
 from storage.runstore import RunConfigMismatch, RunLocked, RunStore
 from storage.shards import ShardWriter
 
@@ -185,6 +185,7 @@ def _scene_inputs(settings: Settings):
     """Targets (from the store) and distractors, loaded once per worker process and run."""
     key = (settings.run_dir, repr(settings.objects.distractors))
     if key not in _WORKER_CACHE:
+        use_codec_threads(1)
         location = Location(settings.run_dir)
         targets = []
         for obj_id in stored_object_ids(location):

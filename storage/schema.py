@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numcodecs import blosc
 from zarr.codecs import BloscCodec, BloscShuffle
 
 FORMAT_VERSION = 1
@@ -60,6 +61,12 @@ def compressor(dtype: np.dtype, codec: str = DEFAULT_CODEC, clevel: int = DEFAUL
     """Blosc; bit-shuffle for multi-byte numbers and bit planes, byte shuffle for uint8 images."""
     shuffle = BloscShuffle.shuffle if np.dtype(dtype).itemsize == 1 else BloscShuffle.bitshuffle
     return BloscCodec(cname=codec, clevel=clevel, shuffle=shuffle)
+
+
+def use_codec_threads(n: int) -> None:
+    """Threads Blosc may use in this process. A generation worker sets 1: the cores are already
+    shared out one worker each, and Blosc's default (one thread per core) oversubscribes them."""
+    blosc.set_nthreads(n)
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,6 @@
 # The CPU default: 64 px crops, a 1.5 M-parameter U-Net with a Pix2Pose-style fully connected
 # bottleneck, at most 1200 training crops x 40 epochs (<= 1500 steps of 32). On the demo run
-# (971 training crops) it takes about 10 min on 2 cores when the machine is otherwise idle.
+# (971 training crops) it takes about 8 min on 2 cores when the machine is otherwise idle.
 seed: 0
 cache: true
 crop:
