@@ -73,3 +73,20 @@ def test_same_frames_same_checksums_on_a_url(tmp_path):
     c = write_shard(memory, 0, frames)
     assert c["checksums"] == a["checksums"]
     assert ShardReader(memory, 0).frame(1).instances[2].obj_id == frames[1].instances[2].obj_id
+
+
+def test_codec_changes_bytes_at_rest_but_not_checksums(tmp_path):
+    rng = np.random.default_rng(5)
+    frames = [random_frame(rng) for _ in range(2)]
+    records = {}
+    for codec in schema.CODECS:
+        location = Location(str(tmp_path / codec))
+        writer = ShardWriter(location, 0, len(frames), *frames[0].shape, codec=codec, clevel=3)
+        for i, frame in enumerate(frames):
+            writer.add(frame, scene_index=0, view_index=i)
+        records[codec] = writer.commit(seed=0)
+        blosc = zarr.open_group(str(tmp_path / codec / schema.shard_group(0)), mode="r")["rgb"].metadata.codecs[-1]
+        assert blosc.cname.value == codec
+        assert ShardReader(location, 0).checksums() == records[codec]["checksums"]
+    assert records["lz4"]["checksums"] == records["zstd"]["checksums"]
+    assert all(v.startswith("crc32:") for v in records["lz4"]["checksums"].values())
