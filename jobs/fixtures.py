@@ -3,6 +3,7 @@
     forge-fixture objects=household type=auto out_dir=DIR
     forge-fixture objects=files objects.glob=scan.ply type=topdown out_dir=DIR
     forge-fixture layout=scene.yaml out_dir=DIR          # one scene fixture for a layout
+    forge-fixture layout=drop objects.names=[teabox,paste] out_dir=DIR   # ... for a physics drop
     forge-fixture fixture/printer=bambu_x1 tag.size_mm=30 clearance_mm=0.2 ...
 
 Per fixture DIR/<id>_<name>/ (or DIR/scene/) holds fixture.stl (binary, mm), fixture.3mf,
@@ -24,7 +25,7 @@ from factory.fixtures.auto import build_fixture, fixture_record
 from factory.fixtures.checks import check_fixture
 from factory.fixtures.config import FixtureConfig
 from factory.fixtures.preview import fixture_preview
-from factory.fixtures.scene import build_scene
+from factory.fixtures.scene import build_scene, dropped_layout
 from factory.fixtures.seat import SeatError
 from factory.objects.household import household_objects
 from factory.objects.loaders import load_mesh_file
@@ -33,7 +34,8 @@ from factory.objects.sets import ObjectsConfig, load_targets
 from factory.rng import derive_rng
 from factory.tags import SheetTag, tag_sheet
 from jobs.common import CONF_DIR, JobFailed, entry_point, log, stage_config
-from storage.fixtures import file_sha256, read_layout, write_3mf_mm, write_json, write_stl_mm, write_tag_sheet
+from storage.fixtures import (file_sha256, read_layout, write_3mf_mm, write_json, write_layout, write_stl_mm,
+                              write_tag_sheet)
 from storage.images import write_png
 
 
@@ -74,6 +76,32 @@ def layout_placements(path: str, objects: ObjectsConfig) -> list:
     return placements
 
 
+def drop_placements(objects: ObjectsConfig, cfg: FixtureConfig, layout_path: Path, *, seed: int) -> list:
+    """Placements of the ``objects`` dropped by the physics (``layout=drop``), written to
+    ``layout_path`` as a layout file so the scene can be rebuilt or edited (``layout=FILE``)."""
+    if objects.source == "bop":
+        raise ConfigError("layout", "layout=drop takes objects=household or objects=files (a layout cannot name BOP models)")
+    loaded = load_targets(objects)
+    if loaded.rejected:
+        raise JobFailed("object files rejected: " + "; ".join(f"{p}: {r}" for p, r in loaded.rejected))
+    try:
+        placements, result = dropped_layout(loaded.models, cfg.scene.drop_box_mm, rng=derive_rng(seed, "fixture-drop"))
+    except ValueError as exc:  # a body that cannot fit the box
+        raise ConfigError("scene.drop_box_mm", str(exc)) from None
+    print(f"drop: {result.summary()}")
+    if not placements:
+        raise JobFailed("layout=drop: no object came to rest in the box (scene.drop_box_mm)")
+    entries = []
+    for model, T in placements:
+        where = ({"name": model.name} if objects.source == "household"
+                 else {"file": str(Path(model.source).resolve()), "units": objects.units})
+        rpy = Rotation.from_matrix(T[:3, :3]).as_euler("xyz", degrees=True)
+        entries.append({**where, "xyz_mm": [round(float(v) * 1e3, 4) for v in T[:3, 3]],
+                        "rpy_deg": [round(float(v), 5) for v in rpy]})
+    write_layout(layout_path, entries, comment=f"forge-fixture layout=drop, seed {seed}: {result.summary()}")
+    return layout_placements(str(layout_path), objects)
+
+
 def write_fixture(folder: Path, fixture, placements, report, cfg: FixtureConfig, preview_size: int) -> None:
     hashes = {m.source: file_sha256(m.source) for m, _ in placements if m.source and Path(m.source).is_file()}
     write_stl_mm(folder / "fixture.stl", fixture.mesh)
@@ -98,7 +126,10 @@ def main(cfg: DictConfig) -> None:
     objects = stage_config(cfg, "objects", ObjectsConfig)
     out = Path(cfg.out_dir)
     sheet, failed = [], []
-    if cfg.layout:
+    if cfg.layout == "drop":
+        placements = drop_placements(objects, fcfg, out / "scene" / "layout.yaml", seed=cfg.seed)
+        units = [("scene", placements, lambda: build_scene(placements, fcfg, fcfg.tag.first_id))]
+    elif cfg.layout:
         placements = layout_placements(cfg.layout, objects)
         units = [("scene", placements, lambda: build_scene(placements, fcfg, fcfg.tag.first_id))]
     else:

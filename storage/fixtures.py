@@ -108,3 +108,11 @@ def read_layout(path: str | Path) -> list:
             item["name"] = str(entry["name"])
         out.append(item)
     return out
+
+
+def write_layout(path: str | Path, entries: list, comment: str = "") -> None:
+    """A layout file ``read_layout`` reads back: entries {name | file, xyz_mm, rpy_deg}."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    header = "".join(f"# {line}\n" for line in comment.splitlines())
+    path.write_text(header + yaml.safe_dump({"objects": entries}, sort_keys=False, default_flow_style=None))

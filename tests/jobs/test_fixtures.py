@@ -6,6 +6,8 @@ import numpy as np
 import pytest
 import trimesh
 
+from storage.fixtures import read_layout
+
 
 def run_job(*args, cwd):
     return subprocess.run([sys.executable, "-m", "jobs.fixtures", *args], cwd=cwd, capture_output=True, text=True, timeout=300)
@@ -53,3 +55,25 @@ def test_forge_fixture_scene_layout_and_printer_option(tmp_path):
     record = json.loads((out / "scene" / "fixture.json").read_text())
     assert record["type"] == "scene" and set(record["tags"][0]["T_tag_obj"]) == {"6", "4"}  # household ids
     assert "256" in result.stdout  # the Bambu bed went into the checks
+
+
+@pytest.mark.slow
+def test_forge_fixture_scene_from_a_physics_drop(tmp_path):
+    out = tmp_path / "out"
+    result = run_job("layout=drop", "objects.names=[teabox,paste]", "objects.target_vertices=800", f"out_dir={out}",
+                     "checks.samples=4000", "sheet_dpi=200", "preview_size=96", "seed=2", cwd=tmp_path)
+    assert "drop: 2 of 2 bodies kept" in result.stdout, result.stdout + result.stderr
+    layout = out / "scene" / "layout.yaml"
+    entries = read_layout(layout)
+    assert [e["name"] for e in entries] == ["paste", "teabox"] or [e["name"] for e in entries] == ["teabox", "paste"]
+    assert all(e["xyz_mm"][2] > 10.0 for e in entries)  # resting on the table, centres above it
+    record = json.loads((out / "scene" / "fixture.json").read_text())
+    assert record["type"] == "scene"
+    assert result.returncode in (0, 1), result.stderr  # 1 only when a printability check fails
+    rebuilt = run_job(f"layout={layout}", "objects.target_vertices=800", f"out_dir={tmp_path / 'again'}",
+                      "checks.samples=4000", "sheet_dpi=200", "preview_size=96", cwd=tmp_path)
+    again = json.loads((tmp_path / "again" / "scene" / "fixture.json").read_text())
+    assert again["tags"][0]["T_tag_obj"].keys() == record["tags"][0]["T_tag_obj"].keys()
+    assert np.allclose(np.array(list(again["tags"][0]["T_tag_obj"].values())),
+                       np.array(list(record["tags"][0]["T_tag_obj"].values())), atol=1e-6)
+    assert rebuilt.returncode == result.returncode
