@@ -4,6 +4,9 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DEMO_DIR ?= demo_out
+# 128 scenes x 4 views (512 frames, about 2.5 min): many scenes rather than many views of few,
+# the data forge-train's CPU default is measured on.
+DEMO_RUN ?= run.n_shards=16 run.scenes_per_shard=8 camera.n_views=4
 
 .PHONY: venv demo test test-fast bench clean
 
@@ -17,7 +20,7 @@ $(STAMP): pyproject.toml
 
 demo: $(STAMP)
 	$(BIN)/forge-objects out=$(DEMO_DIR)/objects.png
-	$(BIN)/forge-generate run_dir=$(DEMO_DIR)/run
+	$(BIN)/forge-generate run_dir=$(DEMO_DIR)/run $(DEMO_RUN)
 	$(BIN)/forge-export run_dir=$(DEMO_DIR)/run out_dir=$(DEMO_DIR)/bop
 	$(BIN)/forge-check-bop $(DEMO_DIR)/bop --every 5
 	@echo "demo: run store $(DEMO_DIR)/run (forge-status $(DEMO_DIR)/run), BOP dataset $(DEMO_DIR)/bop, sheets $(DEMO_DIR)/objects.png $(DEMO_DIR)/run/contact_sheet.png"

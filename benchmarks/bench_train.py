@@ -21,7 +21,8 @@ def _step_time(model_config: ModelConfig, size: int, batch: int, repeats: int = 
     optimizer = torch.optim.Adam(model.parameters(), 1e-3)
     b = {"rgb": torch.rand(batch, 3, size, size), "xyz": torch.rand(batch, 3, size, size),
          "mask": (torch.rand(batch, 1, size, size) > 0.5).float(),
-         "sym_A": torch.eye(3).expand(batch, 1, 3, 3).contiguous(), "sym_b": torch.zeros(batch, 1, 3)}
+         "sym_A": torch.eye(3).expand(batch, 1, 3, 3).contiguous(), "sym_b": torch.zeros(batch, 1, 3),
+         "site": torch.zeros(batch, 3)}
     times = []
     for _ in range(repeats + 1):
         start = time.perf_counter()
@@ -37,10 +38,12 @@ def _step_time(model_config: ModelConfig, size: int, batch: int, repeats: int = 
 
 def main() -> None:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
-    default = _step_time(ModelConfig(), 64, 32)
-    baseline = _step_time(ModelConfig(base_channels=32, depth=4, global_latent=512), 128, 32, repeats=3)
+    default = _step_time(ModelConfig(translation_head=True), 64, 32)
+    baseline = _step_time(ModelConfig(base_channels=32, depth=4, global_latent=512, translation_head=True), 128, 32,
+                          repeats=3)
     print(f"CPU default step {default:.3f} s vs GPU config on this CPU {baseline:.3f} s ({baseline / default:.1f}x)")
-    print(f"  -> the CPU default (<= 1200 crops x 40 epochs = 1500 steps): about {default * 1500 / 60:.1f} min of steps")
+    print(f"  -> the CPU default on the demo run (2682 crops x 36 epochs = 3024 steps): "
+          f"about {default * 3024 / 60:.1f} min of steps")
     from tests.factory.train.synthetic import SyntheticSource
     src = SyntheticSource(n_scenes=4, views=3, per_scene=3, obj_ids=(1, 4, 6))
     start = time.perf_counter()

@@ -1,6 +1,7 @@
 # The CPU default: 64 px crops, a 1.5 M-parameter U-Net with a Pix2Pose-style fully connected
-# bottleneck, at most 1200 training crops x 40 epochs (<= 1500 steps of 32). On the demo run
-# (971 training crops) it takes about 8 min on 2 cores when the machine is otherwise idle.
+# bottleneck and a SITE translation head, every training crop x 36 epochs. On the demo run
+# (128 scenes x 4 views: 2682 training crops, about 3000 steps of 32) it takes 16-19 min on
+# 2 cores (30 epochs: 15 min, same translation, rotation 116 instead of 99 degrees).
 seed: 0
 cache: true
 crop:
@@ -12,11 +13,13 @@ crop:
   targets_only: true
 augment:
   aug_prob: 0.5
+  rotate_deg: 0.0   # scenes already show objects at every in-plane angle; the best measured CPU run used none
 model:
   base_channels: 16
   depth: 3
   coord_channels: true
   global_latent: 256
+  translation_head: true   # translation from the crop (CDPN SITE), rotation from PnP
 loss:
   fg_weight: 3.0
   bg_weight: 1.0
@@ -24,11 +27,11 @@ loss:
   error_weight: 1.0
   spread_weight: 0.5   # against shrunk (blurred) coordinates, which put PnP's depth too close
 optim:
-  epochs: 40
+  epochs: 36
   batch_size: 32
   lr: 0.002
   lr_gamma: 0.95
-  max_train_crops: 1200
+  max_train_crops: 0
   num_workers: 0
 split:
   val_fraction: 0.1

@@ -17,6 +17,7 @@ model:
   depth: 4
   coord_channels: true
   global_latent: 512
+  translation_head: true
 loss:
   spread_weight: 0.5
 optim:

@@ -42,6 +42,7 @@ from factory.frame import Frame, InstanceGT
 from factory.rng import derive_rng
 from factory.train.augment import AugmentConfig, augment_crop
 from factory.train.crops import Crop, CropConfig, extract_crop, qualifies
+from factory.train.pose import site_target
 
 
 @dataclass(frozen=True, eq=False)
@@ -298,7 +299,8 @@ class CropDataset(torch.utils.data.Dataset):
 
     Keys: rgb, xyz, mask, crop_to_image, K, T_m2c, obj_id, variant_id (see ``crop_tensors``),
     sym_A (S, 3, 3) / sym_b (S, 3) float32 (the object's symmetries in normalised coordinates,
-    padded with the identity to the largest S of the objects table), item (int).
+    padded with the identity to the largest S of the objects table), site (3,) float32 (the
+    crop's scale-invariant translation, ``pose.site_target``), item (int).
 
     ``dataset[i]`` is the plain crop; ``dataset[(epoch, i)]`` (from ``EpochSampler``) is crop i
     augmented with a generator derived from (seed, epoch, i). ``cache=True`` keeps the plain
@@ -376,5 +378,8 @@ class CropDataset(torch.utils.data.Dataset):
         A, b = self._sym[crop.obj_id]
         out["sym_A"] = torch.from_numpy(A)
         out["sym_b"] = torch.from_numpy(b)
+        entry = self.source.objects[crop.obj_id]
+        out["site"] = torch.from_numpy(site_target(crop.T_m2c, crop.K, crop.crop_to_image, crop.size,
+                                                   entry.diameter).astype(np.float32))
         out["item"] = torch.tensor(int(i))
         return out

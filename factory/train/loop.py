@@ -19,7 +19,7 @@ from factory.train.dataset import ObjectEntry, SplitConfig
 from factory.train.losses import LossConfig, pix2pose_loss
 from factory.train.metrics import coordinate_error_255, pose_record
 from factory.train.model import ModelConfig
-from factory.train.pose import PnPConfig, pose_from_prediction
+from factory.train.pose import PnPConfig, pose_from_prediction, translation_from_site
 
 
 @dataclass
@@ -89,8 +89,8 @@ class TrainConfig:
                 f"{self.crop.size} px is not divisible by 2**model.depth = {factor}")
 
 
-def _to(batch: Mapping[str, torch.Tensor], device: torch.device, keys=("rgb", "xyz", "mask", "sym_A", "sym_b")):
-    return {k: batch[k].to(device, non_blocking=True) for k in keys}
+def _to(batch: Mapping[str, torch.Tensor], device: torch.device, keys=("rgb", "xyz", "mask", "sym_A", "sym_b", "site")):
+    return {k: batch[k].to(device, non_blocking=True) for k in keys if k in batch}
 
 
 def train_epoch(model: torch.nn.Module, loader, optimizer: torch.optim.Optimizer, loss_config: LossConfig,
@@ -139,7 +139,9 @@ def evaluate_losses(model: torch.nn.Module, loader, loss_config: LossConfig, dev
 @torch.no_grad()
 def evaluate_poses(model: torch.nn.Module, loader, objects: Mapping[int, ObjectEntry], pnp: PnPConfig,
                    device: torch.device, *, seed: int = 0, n_samples: int = 0) -> tuple[list[dict], list[dict]]:
-    """Per-crop records (obj_id, variant_id, item, pose errors, coord_err (3,) in 0-255) and up to
+    """Per-crop records (obj_id, variant_id, item, pose errors, coord_err (3,) in 0-255; with a
+    translation head the pose takes its translation from the SITE and ``pnp_te_mm`` /
+    ``pnp_re_deg`` / ``pnp_add_mm`` keep PnP's own pose errors) and up to
     ``n_samples`` evenly spread samples (numpy rgb, pred/gt xyz, masks, record) for panels.
 
     The RANSAC of crop ``item`` is seeded with (seed, item), so results do not depend on
@@ -154,16 +156,26 @@ def evaluate_poses(model: torch.nn.Module, loader, objects: Mapping[int, ObjectE
         xyz = out["xyz"].permute(0, 2, 3, 1).cpu().numpy()
         mask = torch.sigmoid(out["mask_logit"])[:, 0].cpu().numpy()
         err = out["error"][:, 0].cpu().numpy()
+        site = out["site"].cpu().numpy().astype(np.float64) if "site" in out else None
         for k in range(xyz.shape[0]):
             item = int(batch["item"][k])
             obj_id = int(batch["obj_id"][k])
             entry = objects[obj_id]
-            est = pose_from_prediction(xyz[k], mask[k], batch["crop_to_image"][k].numpy(), batch["K"][k].numpy(),
-                                       entry.bbox_min, entry.bbox_size, error=err[k], config=pnp,
-                                       seed=seed * 1_000_003 + item)
+            A, K = batch["crop_to_image"][k].numpy(), batch["K"][k].numpy()
+            est = pose_from_prediction(xyz[k], mask[k], A, K, entry.bbox_min, entry.bbox_size, error=err[k],
+                                       config=pnp, seed=seed * 1_000_003 + item)
             gt_xyz = batch["xyz"][k].permute(1, 2, 0).numpy()
             gt_mask = batch["mask"][k, 0].numpy() > 0.5
-            rec = pose_record(est.T_m2c, batch["T_m2c"][k].numpy(), entry)
+            T_gt = batch["T_m2c"][k].numpy()
+            T_est = est.T_m2c
+            pnp_only = {}
+            if site is not None and T_est is not None:
+                pnp_only = {f"pnp_{key}": value for key, value in pose_record(T_est, T_gt, entry).items()
+                            if key in ("te_mm", "re_deg", "add_mm")}
+                T_est = T_est.copy()
+                T_est[:3, 3] = translation_from_site(site[k], K, A, xyz.shape[1], entry.diameter)
+            rec = pose_record(T_est, T_gt, entry)
+            rec.update(pnp_only)
             rec.update(obj_id=obj_id, variant_id=int(batch["variant_id"][k]), item=item, reason=est.reason,
                        n_inliers=est.n_inliers,
                        coord_err=coordinate_error_255(xyz[k], gt_xyz, gt_mask, batch["sym_A"][k].numpy(),

@@ -21,9 +21,10 @@ class LossConfig:
     mask_weight: float = 1.0
     error_weight: float = 1.0
     spread_weight: float = 0.0
+    site_weight: float = 1.0  # L1 on the SITE, when the model has a translation head
 
     def __post_init__(self):
-        for name in ("fg_weight", "bg_weight", "mask_weight", "error_weight", "spread_weight"):
+        for name in ("fg_weight", "bg_weight", "mask_weight", "error_weight", "spread_weight", "site_weight"):
             require(getattr(self, name) >= 0, name, f"{getattr(self, name)} must be >= 0")
         require(self.fg_weight > 0, "fg_weight", "must be > 0 (nothing would train the coordinates)")
 
@@ -61,6 +62,10 @@ def pix2pose_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
     l_mask = F.binary_cross_entropy_with_logits(out["mask_logit"], mask)
     total = l_xyz + config.mask_weight * l_mask + config.error_weight * l_err
     parts = {"xyz": l_xyz.detach(), "mask": l_mask.detach(), "error": l_err.detach(), "best_sym": best.detach()}
+    if "site" in out and config.site_weight > 0:
+        l_site = (out["site"] - batch["site"]).abs().mean()
+        total = total + config.site_weight * l_site
+        parts["site"] = l_site.detach()
     if config.spread_weight > 0:
         target = symmetric_targets(batch["xyz"], mask, batch["sym_A"], batch["sym_b"])
         target = target[torch.arange(len(best), device=best.device), best]

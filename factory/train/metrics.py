@@ -128,7 +128,8 @@ def _group(records: Sequence[dict]) -> dict:
         "re_deg": _stats(r["re_deg"] for r in found),
         "add_mm": _stats(r["add_mm"] for r in found),
         "coord_err_255": {ch: _stats(coord[:, k]) for k, ch in enumerate("RGB")} | {"RGB": _stats(coord.mean(axis=1))},
-    }
+    } | ({f"pnp_{key}": _stats(r[f"pnp_{key}"] for r in found if f"pnp_{key}" in r) for key in ("te_mm", "add_mm")}
+         if any("pnp_te_mm" in r for r in found) else {})
 
 
 def summarize(records: Sequence[dict], names: Optional[dict] = None) -> dict:
@@ -137,7 +138,8 @@ def summarize(records: Sequence[dict], names: Optional[dict] = None) -> dict:
     is that fraction, and ADD(-S) recall counts a missing pose as a miss.
 
     Top-level ``median_te_mm`` / ``median_re_deg`` repeat the overall medians (None when no
-    pose was found at all).
+    pose was found at all). Records with PnP's own translation (``pnp_te_mm``, from a model
+    whose translation comes from the SITE head) add ``pnp_te_mm`` / ``pnp_add_mm`` statistics.
     """
     overall = _group(records)
     per_object = {}

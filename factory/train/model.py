@@ -10,6 +10,8 @@ scale it for a GPU), with two cheap aids:
   convolution can tell where in the crop it is (coordinates depend on it);
 - global context: the bottleneck, pooled to 4 x 4, goes through a fully connected layer (the
   Pix2Pose bottleneck) whose output is added back, so every pixel sees the whole object.
+``translation_head`` adds CDPN's scale-invariant translation (SITE, ``pose.site_target``),
+regressed from the pooled bottleneck.
 """
 from dataclasses import dataclass
 
@@ -25,12 +27,14 @@ class ModelConfig:
     """base_channels : width of the first level (doubled per level, capped at 8x).
     depth : number of stride-2 levels (the crop side must be divisible by 2**depth).
     coord_channels : feed the crop-pixel position as 2 extra input channels.
-    global_latent : width of the fully connected bottleneck (0 = none)."""
+    global_latent : width of the fully connected bottleneck (0 = none).
+    translation_head : also regress the crop's SITE (3 numbers) from the bottleneck."""
 
     base_channels: int = 16
     depth: int = 3
     coord_channels: bool = True
     global_latent: int = 256
+    translation_head: bool = False
 
     def __post_init__(self):
         require(4 <= self.base_channels <= 256, "base_channels", f"{self.base_channels} is outside 4..256")
@@ -66,7 +70,8 @@ class Pix2PoseNet(nn.Module):
 
     xyz (B, 3, N, N) in [0, 1] (sigmoid): normalised canonical coordinates;
     mask_logit (B, 1, N, N): visible-foreground logit;
-    error (B, 1, N, N) in [0, 1] (sigmoid): predicted per-pixel |xyz error| (channel mean).
+    error (B, 1, N, N) in [0, 1] (sigmoid): predicted per-pixel |xyz error| (channel mean);
+    site (B, 3), with ``translation_head`` only: the predicted SITE.
     """
 
     MEAN, STD = 0.45, 0.25
@@ -82,6 +87,9 @@ class Pix2PoseNet(nn.Module):
         self.context = GlobalContext(widths[-1], config.global_latent) if config.global_latent else nn.Identity()
         self.up = nn.ModuleList(_block(widths[i + 1] + widths[i], widths[i]) for i in reversed(range(config.depth)))
         self.head = nn.Conv2d(widths[0], 5, 1)
+        grid = GlobalContext.GRID
+        self.site = nn.Sequential(nn.AdaptiveAvgPool2d(grid), nn.Flatten(), nn.Linear(widths[-1] * grid * grid, 128),
+                                  nn.ReLU(inplace=True), nn.Linear(128, 3)) if config.translation_head else None
 
     def forward(self, rgb: torch.Tensor) -> dict[str, torch.Tensor]:
         if rgb.shape[-1] % self.factor or rgb.shape[-2] % self.factor:
@@ -99,11 +107,15 @@ class Pix2PoseNet(nn.Module):
             skips.append(x)
         skips.pop()
         x = self.context(x)
+        site = self.site(x) if self.site is not None else None
         for up in self.up:
             x = F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=False)
             x = up(torch.cat([x, skips.pop()], dim=1))
         out = self.head(x)
-        return {"xyz": torch.sigmoid(out[:, :3]), "mask_logit": out[:, 3:4], "error": torch.sigmoid(out[:, 4:5])}
+        result = {"xyz": torch.sigmoid(out[:, :3]), "mask_logit": out[:, 3:4], "error": torch.sigmoid(out[:, 4:5])}
+        if site is not None:
+            result["site"] = site
+        return result
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -4,6 +4,12 @@ Crop pixel centres are mapped back to the full image through the crop's ``crop_t
 affine; predicted normalised coordinates are de-normalised to model metres with the object's
 bbox; ``cv2.solvePnPRansac`` (USAC, seeded explicitly) finds the pose and
 ``cv2.solvePnPRefineLM`` refines it on the inliers. Usable on any crop, in or out of training.
+
+Translation can instead come from CDPN's scale-invariant translation (SITE): the network
+regresses where the object's origin projects relative to the crop and its depth relative to
+the crop's scale (``site_target`` / ``translation_from_site``); rotation stays PnP's. Depth from
+PnP on uncertain coordinates is biased (regression towards the mean coordinate shrinks the
+point cloud, which PnP puts too close), which this avoids.
 """
 from dataclasses import dataclass
 from typing import Optional
@@ -12,7 +18,7 @@ import cv2
 import numpy as np
 
 from factory.config import require
-from factory.train.crops import affine_scale, apply_affine, crop_pixel_grid, denormalise_xyz
+from factory.train.crops import affine_scale, apply_affine, crop_pixel_grid, denormalise_xyz, invert_affine
 
 
 @dataclass
@@ -164,3 +170,36 @@ def pose_from_prediction(xyz_n: np.ndarray, mask_prob: np.ndarray, crop_to_image
         return PoseEstimate(None, f"too few {note} pixels ({len(model_pts)} < {config.min_points})", len(model_pts))
     threshold = config.reproj_crop_px * affine_scale(np.asarray(crop_to_image, np.float64))
     return solve_pnp(model_pts, image_pts, K, threshold_px=threshold, config=config, seed=seed)
+
+
+def _focal(K: np.ndarray) -> float:
+    return float(np.sqrt(K[0, 0] * K[1, 1]))
+
+
+def site_target(T_m2c: np.ndarray, K: np.ndarray, crop_to_image: np.ndarray, crop_size: int,
+                diameter: float) -> np.ndarray:
+    """(3,) the SITE of a crop: (dx, dy), where the model origin projects relative to the crop
+    centre in crop sides, and log(z side / (f diameter)) with ``side`` the crop's extent in image
+    pixels — about log(1.5 extent / diameter) for an object filling its crop, whatever its
+    distance, so a network can read it off the crop."""
+    t = np.asarray(T_m2c, np.float64)[:3, 3]
+    K = np.asarray(K, np.float64)
+    A = np.asarray(crop_to_image, np.float64)
+    origin = (K @ t)[:2] / t[2]
+    in_crop = apply_affine(invert_affine(A), origin[None])[0]
+    centre = (crop_size - 1) / 2.0
+    side = affine_scale(A) * crop_size
+    return np.array([(in_crop[0] - centre) / crop_size, (in_crop[1] - centre) / crop_size,
+                     np.log(t[2] * side / (_focal(K) * diameter))])
+
+
+def translation_from_site(site: np.ndarray, K: np.ndarray, crop_to_image: np.ndarray, crop_size: int,
+                          diameter: float) -> np.ndarray:
+    """(3,) metres, camera-frame translation of the model origin from a (predicted) SITE."""
+    K = np.asarray(K, np.float64)
+    A = np.asarray(crop_to_image, np.float64)
+    centre = (crop_size - 1) / 2.0
+    in_crop = centre + crop_size * np.asarray(site[:2], np.float64)
+    origin = apply_affine(A, in_crop[None])[0]
+    z = float(np.exp(site[2])) * _focal(K) * diameter / (affine_scale(A) * crop_size)
+    return z * (np.linalg.inv(K) @ np.array([origin[0], origin[1], 1.0]))

@@ -6,7 +6,7 @@ from factory.train.augment import rotate_crop
 from factory.train.crops import CropConfig
 from factory.train.dataset import CropDataset, index_crops
 from factory.train.metrics import rotation_error_deg, translation_error_mm
-from factory.train.pose import PnPConfig, pose_from_prediction
+from factory.train.pose import PnPConfig, pose_from_prediction, site_target, translation_from_site
 
 
 @pytest.fixture(scope="module")
@@ -95,3 +95,43 @@ def test_pnp_is_seeded_explicitly(source, crops):
 def test_pnp_config_errors_name_the_key():
     with pytest.raises(ConfigError, match="min_points"):
         PnPConfig(min_points=3)
+
+
+def test_site_round_trips_the_translation_also_through_a_rotated_crop(source, crops):
+    for crop in crops[:6]:
+        entry = source.objects[crop.obj_id]
+        for c in (crop, rotate_crop(crop, -71.0)):
+            site = site_target(c.T_m2c, c.K, c.crop_to_image, c.size, entry.diameter)
+            t = translation_from_site(site, c.K, c.crop_to_image, c.size, entry.diameter)
+            assert np.allclose(t, crop.T_m2c[:3, 3], atol=1e-9)
+        assert np.abs(site[:2]).max() < 0.5  # the origin projects inside the crop it was cut around
+
+
+def test_site_depth_does_not_depend_on_distance():
+    K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+    sites = []
+    for z in (0.5, 1.0, 2.0):
+        T = np.eye(4)
+        T[:3, 3] = [0.05, -0.02, z]
+        side = 1.5 * 600.0 * 0.1 / z  # a 10 cm object's box enlarged 1.5x, in image pixels
+        centre = K @ T[:3, 3] / z
+        A = np.array([[side / 64, 0, centre[0] - side / 2], [0, side / 64, centre[1] - side / 2]])
+        sites.append(site_target(T, K, A, 64, 0.1))
+    assert np.allclose(sites[0], sites[1]) and np.allclose(sites[1], sites[2])
+    assert sites[0][2] == pytest.approx(np.log(1.5))
+
+
+def test_translation_head_is_trained_by_the_site_loss():
+    import torch
+    from factory.train.losses import LossConfig, pix2pose_loss
+    from factory.train.model import ModelConfig, Pix2PoseNet
+    torch.manual_seed(0)
+    model = Pix2PoseNet(ModelConfig(base_channels=4, depth=2, translation_head=True))
+    b = {"rgb": torch.rand(2, 3, 16, 16), "xyz": torch.rand(2, 3, 16, 16), "mask": torch.ones(2, 1, 16, 16),
+         "sym_A": torch.eye(3).expand(2, 1, 3, 3), "sym_b": torch.zeros(2, 1, 3), "site": torch.ones(2, 3)}
+    out = model(b["rgb"])
+    assert out["site"].shape == (2, 3)
+    _, with_site = pix2pose_loss(out, b, LossConfig(site_weight=1.0))
+    _, without = pix2pose_loss(out, b, LossConfig(site_weight=0.0))
+    assert "site" in with_site and "site" not in without
+    assert float(with_site["site"]) == pytest.approx(float((out["site"].detach() - 1).abs().mean()), rel=1e-5)
