@@ -69,16 +69,22 @@ def layout_placements(path: str, objects: ObjectsConfig) -> list:
             model = household[entry["name"]]
         else:
             model, _ = load_mesh_file(entry["file"], obj_id=k + 1, options=PrepareOptions(units=entry["units"]))
-        T = np.eye(4)
-        T[:3, :3] = Rotation.from_euler("xyz", entry["rpy_deg"], degrees=True).as_matrix()
-        T[:3, 3] = np.asarray(entry["xyz_mm"]) * 1e-3
-        placements.append((model, T))
+        placements.append((model, layout_pose(entry)))
     return placements
+
+
+def layout_pose(entry: dict) -> np.ndarray:
+    """T_scene_obj (4, 4), metres, of a layout entry (``xyz_mm``, ``rpy_deg`` as x-y-z Euler angles)."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("xyz", entry["rpy_deg"], degrees=True).as_matrix()
+    T[:3, 3] = np.asarray(entry["xyz_mm"]) * 1e-3
+    return T
 
 
 def drop_placements(objects: ObjectsConfig, cfg: FixtureConfig, layout_path: Path, *, seed: int) -> list:
     """Placements of the ``objects`` dropped by the physics (``layout=drop``), written to
-    ``layout_path`` as a layout file so the scene can be rebuilt or edited (``layout=FILE``)."""
+    ``layout_path`` as a layout file so the scene can be rebuilt or edited (``layout=FILE``).
+    The poses returned are the file's (rounded as written), so both routes build the same part."""
     if objects.source == "bop":
         raise ConfigError("layout", "layout=drop takes objects=household or objects=files (a layout cannot name BOP models)")
     loaded = load_targets(objects)
@@ -99,7 +105,7 @@ def drop_placements(objects: ObjectsConfig, cfg: FixtureConfig, layout_path: Pat
         entries.append({**where, "xyz_mm": [round(float(v) * 1e3, 4) for v in T[:3, 3]],
                         "rpy_deg": [round(float(v), 5) for v in rpy]})
     write_layout(layout_path, entries, comment=f"forge-fixture layout=drop, seed {seed}: {result.summary()}")
-    return layout_placements(str(layout_path), objects)
+    return [(model, layout_pose(entry)) for (model, _), entry in zip(placements, entries)]
 
 
 def write_fixture(folder: Path, fixture, placements, report, cfg: FixtureConfig, preview_size: int) -> None:
@@ -126,11 +132,9 @@ def main(cfg: DictConfig) -> None:
     objects = stage_config(cfg, "objects", ObjectsConfig)
     out = Path(cfg.out_dir)
     sheet, failed = [], []
-    if cfg.layout == "drop":
-        placements = drop_placements(objects, fcfg, out / "scene" / "layout.yaml", seed=cfg.seed)
-        units = [("scene", placements, lambda: build_scene(placements, fcfg, fcfg.tag.first_id))]
-    elif cfg.layout:
-        placements = layout_placements(cfg.layout, objects)
+    if cfg.layout:
+        placements = (drop_placements(objects, fcfg, out / "scene" / "layout.yaml", seed=cfg.seed)
+                      if cfg.layout == "drop" else layout_placements(cfg.layout, objects))
         units = [("scene", placements, lambda: build_scene(placements, fcfg, fcfg.tag.first_id))]
     else:
         loaded = load_targets(objects)

@@ -38,7 +38,7 @@ from jobs.common import CONF_DIR, JobFailed, entry_point, stage_config
 from storage.location import Location
 from storage.objects_store import (StoredObject, object_done, stored_object_ids, variant_chunk_done,
                                    write_canonical, write_variant_chunk)
-from storage.schema import LOCK, object_commit, use_codec_threads
+from storage.schema import CODECS, LOCK, object_commit, use_codec_threads
 from storage.runstore import RunConfigMismatch, RunLocked, RunStore
 from storage.shards import ShardWriter
 
@@ -86,7 +86,7 @@ class StorageConfig:
     clevel: int = 5
 
     def __post_init__(self):
-        require_choice(self.codec, "codec", ["lz4", "zstd"])
+        require_choice(self.codec, "codec", CODECS)
         require(1 <= self.clevel <= 9, "clevel", f"must be in [1, 9], got {self.clevel}")
 
 

@@ -54,7 +54,7 @@ def shard_failure(shard_id: int) -> str:
 
 
 CODECS = ("lz4", "zstd")
-DEFAULT_CODEC, DEFAULT_CLEVEL = "lz4", 5  # lz4: ~2.5x faster writes than zstd 3, ~20 % larger shards
+DEFAULT_CODEC, DEFAULT_CLEVEL = "lz4", 5  # make bench: under half zstd 3's write time, ~25 % larger shards
 
 
 def compressor(dtype: np.dtype, codec: str = DEFAULT_CODEC, clevel: int = DEFAULT_CLEVEL) -> BloscCodec:

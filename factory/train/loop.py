@@ -141,7 +141,7 @@ def evaluate_poses(model: torch.nn.Module, loader, objects: Mapping[int, ObjectE
                    device: torch.device, *, seed: int = 0, n_samples: int = 0) -> tuple[list[dict], list[dict]]:
     """Per-crop records (obj_id, variant_id, item, pose errors, coord_err (3,) in 0-255; with a
     translation head the pose takes its translation from the SITE and ``pnp_te_mm`` /
-    ``pnp_re_deg`` / ``pnp_add_mm`` keep PnP's own pose errors) and up to
+    ``pnp_add_mm`` keep the errors of PnP's own translation) and up to
     ``n_samples`` evenly spread samples (numpy rgb, pred/gt xyz, masks, record) for panels.
 
     The RANSAC of crop ``item`` is seeded with (seed, item), so results do not depend on
@@ -171,7 +171,7 @@ def evaluate_poses(model: torch.nn.Module, loader, objects: Mapping[int, ObjectE
             pnp_only = {}
             if site is not None and T_est is not None:
                 pnp_only = {f"pnp_{key}": value for key, value in pose_record(T_est, T_gt, entry).items()
-                            if key in ("te_mm", "re_deg", "add_mm")}
+                            if key in ("te_mm", "add_mm")}  # the rotation is PnP's either way
                 T_est = T_est.copy()
                 T_est[:3, 3] = translation_from_site(site[k], K, A, xyz.shape[1], entry.diameter)
             rec = pose_record(T_est, T_gt, entry)
