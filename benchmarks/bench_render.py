@@ -33,7 +33,7 @@ def sources(n_variants: int = 2) -> list[TargetSource]:
 
 def bench_scene(targets, distractors, n_targets: int, n_distractors: int, seed: int) -> dict:
     scene_cfg = SceneConfig(n_targets=n_targets, n_distractors=n_distractors)
-    camera = CameraConfig(n_views=N_VIEWS)
+    camera = CameraConfig(n_views=N_VIEWS + 1)  # the first view also loads the compiled kernels
     render = RenderConfig()
     cache = ShapeCache()
     start = time.perf_counter()
@@ -41,16 +41,20 @@ def bench_scene(targets, distractors, n_targets: int, n_distractors: int, seed: 
     build = time.perf_counter() - start
     physics = scene.timings["physics"]
     timings: dict = {}
+    stream = scene.frames(rng=derive_rng(seed, "bench-frames", 0))
+    start = time.perf_counter()
+    next(stream)
+    first = time.perf_counter() - start
     scene.timings = timings
     start = time.perf_counter()
-    frames = list(scene.frames(rng=derive_rng(seed, "bench-frames", 0)))
+    frames = list(stream)
     render_seconds = time.perf_counter() - start
     tiny = []
     surfaces = [p.surface for p in scene.renderer.placed]
-    for T_w2c in scene.views:
+    for T_w2c in scene.views[1:]:
         tiny.append(render_tiny(surfaces, scene.K, T_w2c, camera.width, camera.height)[2])
     n = len(frames)
-    return {"build": build, "physics": physics,
+    return {"build": build, "physics": physics, "first_ms": first * 1000,
             "per_frame_ms": render_seconds / n * 1000, "stages_ms": {k: v / n * 1000 for k, v in timings.items()},
             "tiny_ms": float(np.median(tiny)) * 1000, "kept": len(scene.objects), "summary": scene.drop_summary,
             "visible_targets": np.mean([sum(g.visib_fract > 0 for g in f.instances if g.is_target) for f in frames])}
@@ -71,5 +75,7 @@ def main() -> None:
         print(f"  physics per scene: {result['physics']:.2f} s; whole scene build (physics, views, BVH): {result['build']:.2f} s")
         print(f"  stages, ms/frame: {stages}")
         print(f"  full-GT frame: {result['per_frame_ms']:.0f} ms/frame/core  ({1000 / result['per_frame_ms']:.1f} frames/s/core)")
+        if n_targets == 7:
+            print(f"  the first view of a process, which also loads the compiled kernels: {result['first_ms']:.0f} ms")
         print(f"  baseline pybullet TinyRenderer getCameraImage (depth + segmentation only): {result['tiny_ms']:.0f} ms/frame"
               f"  -> ours / TinyRenderer = {result['per_frame_ms'] / result['tiny_ms']:.2f}x")

@@ -1,9 +1,12 @@
 """CPU ray-cast renderer with full BOP ground truth (Embree via embreex; no OpenGL, no GPU).
 
-A ``SceneRenderer`` builds its BVHs once per scene (all surfaces together, and each object
-alone for the amodal pass) and renders any number of views from them. Pixel (u, v) is the ray
-through ``K^-1 [u, v, 1]``, so ``cv2.projectPoints`` of a model point lands on the pixel that
-sees it; since that ray has z = 1 in the camera frame, its ray parameter is the z-depth.
+A ``SceneRenderer`` builds one BVH and the concatenated surface tables once per scene and
+renders any number of views from them: primary rays (Embree), per-pixel attributes, shadow
+rays (Embree, adaptive: ``RenderConfig.shadow_step``) and shading in fused numba kernels
+(``factory.shading``), then each object's amodal silhouette and BOP counts
+(``factory.amodal``). Pixel (u, v) is the ray through ``K^-1 [u, v, 1]``, so
+``cv2.projectPoints`` of a model point lands on the pixel that sees it; since that ray has
+z = 1 in the camera frame, its ray parameter is the z-depth.
 """
 import time
 from dataclasses import dataclass, field
@@ -12,12 +15,12 @@ from typing import List, Optional
 import cv2
 import numpy as np
 
-from factory import shading
+from factory import amodal, shading
 from factory.config import require, require_range
 from factory.frame import MAX_INSTANCES, Frame, InstanceGT
-from factory.gt import bbox_of, visib_fraction, visible_pixels
+from factory.gt import EMPTY_BBOX, visib_fraction
 from factory.objects.model import ObjectModel
-from factory.raycast import RayScene, sample_texture
+from factory.raycast import RayScene
 
 SHADOW_EPS = 2e-4  # metres: shadow-ray origins step off the surface by this much
 
@@ -35,6 +38,7 @@ class RenderConfig:
     specular: List[float] = field(default_factory=lambda: [0.0, 0.5])
     shininess: List[float] = field(default_factory=lambda: [8.0, 64.0])
     shadows: bool = True
+    shadow_step: int = 3  # shadow rays on every 3rd row and column first, the rest where they disagree; 1: every pixel
     normals: bool = False  # also output camera-frame normal maps
     visib_delta: float = 0.005  # metres, BOP'20 PBR value
     noise_std: List[float] = field(default_factory=lambda: [0.0, 0.02])  # sensor noise, fraction of 255
@@ -45,6 +49,7 @@ class RenderConfig:
         require_range(self.n_lights, "n_lights", low=1, high=8)
         for key in ("light_intensity", "light_height", "ambient", "specular", "shininess", "noise_std", "blur_sigma"):
             require_range(getattr(self, key), key, low=0.0)
+        require(1 <= self.shadow_step <= 8, "shadow_step", f"must be in 1..8, got {self.shadow_step}")
         require(self.visib_delta >= 0, "visib_delta", f"must be >= 0, got {self.visib_delta}")
         require(0.0 <= self.blur_prob <= 1.0, "blur_prob", f"must be in [0, 1], got {self.blur_prob}")
         require(self.light_radius >= 0, "light_radius", f"must be >= 0, got {self.light_radius}")
@@ -84,11 +89,8 @@ class Light:
 class _Placed:
     surface: Surface
     vertices: np.ndarray  # (V, 3) float32 world
-    normals: np.ndarray  # (V, 3) float32 world unit vertex normals
-    xyz: Optional[np.ndarray]  # (V, 3) float32 canonical coordinates
-    face_normals: np.ndarray  # (F, 3) float32 world
-    corner_uv: Optional[np.ndarray]  # (F, 3, 2) float32
-    scene: Optional[RayScene] = None  # this object alone, for the amodal pass
+    vertices_model: np.ndarray  # (V, 3) float64 own frame (the amodal pass rasterises from these)
+    faces: np.ndarray  # (F, 3) int64
 
 
 def draw_lights(cfg: RenderConfig, *, rng: np.random.Generator, center: np.ndarray) -> tuple[list[Light], float]:
@@ -133,15 +135,19 @@ class SceneRenderer:
         self.lights = lights
         self.ambient = ambient
         self.placed: list[_Placed] = []
+        inputs = []
         for surface in surfaces:
+            model = surface.model
             R, t = surface.T_world_model[:3, :3], surface.T_world_model[:3, 3]
-            vertices = (surface.model.vertices @ R.T + t).astype(np.float32)
-            normals = (surface.model.vertex_normals @ R.T).astype(np.float32)
-            xyz = None if surface.xyz_vertices is None else np.asarray(surface.xyz_vertices, np.float32)
-            face_normals = (surface.model.trimesh.face_normals @ R.T).astype(np.float32)
-            alone = RayScene([(vertices, surface.model.faces)]) if surface.instance_id > 0 else None
-            uv = None if surface.model.corner_uv is None else surface.model.corner_uv.astype(np.float32)
-            self.placed.append(_Placed(surface, vertices, normals, xyz, face_normals, uv, alone))
+            vertices = (model.vertices @ R.T + t).astype(np.float32)
+            self.placed.append(_Placed(surface, vertices, np.asarray(model.vertices, np.float64),
+                                       np.asarray(model.faces, np.int64)))
+            inputs.append(shading.SurfaceInput(
+                faces=model.faces, vertex_normals=model.vertex_normals @ R.T, face_normals=model.trimesh.face_normals @ R.T,
+                xyz=None if surface.instance_id == 0 else surface.xyz_vertices, vertex_colors=model.vertex_colors,
+                corner_uv=model.corner_uv, texture=model.texture, base_color=surface.base_color, smooth=surface.smooth,
+                instance_id=surface.instance_id, specular=surface.specular, shininess=surface.shininess))
+        self.tables = shading.build_tables(inputs)
         self.scene = RayScene([(p.vertices, p.surface.model.faces) for p in self.placed])
         self.objects = [p for p in self.placed if p.surface.instance_id > 0]
         self._rays: dict = {}
@@ -174,143 +180,89 @@ class SceneRenderer:
         t0 = clock()
         hits, eye, dirs = self._cast(T_w2c, self._frame_rays(K, width, height), self.scene)
         t1 = clock()
-        n = width * height
-        depth = np.zeros(n, np.float32)
-        instance = np.zeros(n, np.uint16)
-        xyz = np.zeros((n, 3), np.float32)
-        normal_cam = np.zeros((n, 3), np.float32) if self.cfg.normals else None
-        R_w2c, t_w2c = T_w2c[:3, :3], T_w2c[:3, 3]
-        lit = np.flatnonzero(hits.hit)
-        lit = lit[np.argsort(hits.geom[lit], kind="stable")]  # rays grouped by surface
-        geoms = hits.geom[lit]
-        u_all, v_all = hits.u[lit], hits.v[lit]
-        points = np.empty((len(lit), 3), np.float32)
-        normals = np.empty((len(lit), 3), np.float32)
-        albedo = np.empty((len(lit), 3), np.float32)
-        spec = np.empty(len(lit), np.float32)
-        shine = np.empty(len(lit), np.float32)
-        bounds = np.searchsorted(geoms, np.arange(len(self.placed) + 1))
-        for g in range(len(self.placed)):
-            lo, hi = bounds[g], bounds[g + 1]
-            if lo == hi:
-                continue
-            placed = self.placed[g]
-            s = placed.surface
-            idx = lit[lo:hi]
-            prim, u, v = hits.prim[idx], u_all[lo:hi], v_all[lo:hi]
-            faces = s.model.faces
-            if s.smooth:
-                nrm = shading.blend_vertices(placed.normals, faces, prim, u, v)
-            else:
-                nrm = placed.face_normals[prim]
-            nrm = shading.facing_normals(nrm, dirs[idx])  # back faces shade like front faces
-            normals[lo:hi] = nrm
-            if placed.corner_uv is not None and s.model.texture is not None:
-                albedo[lo:hi] = sample_texture(s.model.texture, shading.blend_corners(placed.corner_uv, prim, u, v))
-            else:
-                albedo[lo:hi] = s.model.albedo_at(prim, np.stack([1 - u - v, u, v], axis=1), default=s.base_color)
-            spec[lo:hi], shine[lo:hi] = s.specular, s.shininess
-            if s.instance_id > 0:
-                instance[idx] = s.instance_id
-                if placed.xyz is not None:
-                    xyz[idx] = shading.blend_vertices(placed.xyz, faces, prim, u, v)
-            if normal_cam is not None:
-                normal_cam[idx] = rotate(R_w2c.astype(np.float32), nrm)
-        depth[lit] = hits.t[lit]  # rays have z = 1 in the camera frame: the ray parameter is the z-depth
-        points[:] = dirs[lit] * depth[lit, None] + eye.astype(np.float32)
+        eye32 = eye.astype(np.float32)
+        depth, instance, xyz, points, normals, albedo = shading.surface_attributes(
+            self.tables, hits.geom, hits.prim, hits.u, hits.v, hits.t, dirs, eye32)
+        normal_cam = None
+        if self.cfg.normals:
+            normal_cam = rotate(T_w2c[:3, :3].astype(np.float32), normals)
+            normal_cam[hits.geom < 0] = 0.0
         t2 = clock()
-        color = np.zeros((n, 3), np.float32)
-        color[lit], shadow_time = self._shade(points, normals, albedo, spec, shine, eye)
+        status = self._shadow_status(hits.geom, points, normals, width)
+        t_shadows = clock()
+        positions = np.array([light.position for light in self.lights], np.float32).reshape(-1, 3)
+        colors = np.array([light.color for light in self.lights], np.float32).reshape(-1, 3)
+        color = shading.shade(hits.geom, points, normals, albedo, self.tables.specular, self.tables.shininess, eye32,
+                              positions, colors, status, np.float32(self.ambient))
         rgb = self._sensor(color.reshape(height, width, 3), rng=rng)
         t3 = clock()
         depth_img = depth.reshape(height, width)
         instance_img = instance.reshape(height, width)
         amodal_bits = np.zeros((height, width), np.uint64)
         visib_bits = np.zeros((height, width), np.uint64)
-        gts = [self._instance_gt(placed, K, T_w2c, width, height, depth_img, instance_img, amodal_bits, visib_bits)
+        gts = [self._instance_gt(placed, K, T_w2c, depth_img, instance_img, amodal_bits, visib_bits)
                for placed in self.objects]
         t4 = clock()
         if timings is not None:
-            for key, value in (("raycast", t1 - t0), ("surface", t2 - t1), ("shading", t3 - t2 - shadow_time),
-                               ("shadows", shadow_time), ("amodal_gt", t4 - t3)):
+            for key, value in (("raycast", t1 - t0), ("surface", t2 - t1), ("shadows", t_shadows - t2),
+                               ("shading", t3 - t_shadows), ("amodal_gt", t4 - t3)):
                 timings[key] = timings.get(key, 0.0) + value
         return Frame(rgb=rgb, depth=depth_img, instance=instance_img, xyz=xyz.reshape(height, width, 3),
                      amodal_bits=amodal_bits, visib_bits=visib_bits, K=np.array(K, np.float64),
                      T_w2c=np.array(T_w2c, np.float64), instances=gts,
                      normals=None if normal_cam is None else normal_cam.reshape(height, width, 3))
 
-    def _shade(self, points, normals, albedo, spec, shine, eye) -> tuple[np.ndarray, float]:
-        """Lambert + Blinn-Phong + ambient under the scene's point lights, with hard shadows.
+    def _shadow_status(self, geom: np.ndarray, points: np.ndarray, normals: np.ndarray, width: int) -> np.ndarray:
+        """(L, N) int8 shadow status per light (``shading.LIT`` ...), by shadow rays.
 
-        Returns ((N, 3) float32 linear colour, seconds spent on shadow rays).
+        With ``cfg.shadow_step`` s > 1 only every s-th row and column get a ray up front; a pixel
+        between them reuses their answer when the four around it agree and lie on its surface,
+        and gets its own ray otherwise (shadow edges, object borders).
         """
-        lit_by = np.zeros((len(self.lights), len(points)), bool)
-        shadow_time = 0.0
+        status = np.zeros((len(self.lights), len(geom)), np.int8)
+        if not self.cfg.shadows:
+            status[:] = shading.LIT  # the kernel still skips points facing away
+            return status
+        eps, step = np.float32(SHADOW_EPS), self.cfg.shadow_step
         for l, light in enumerate(self.lights):
             position = light.position.astype(np.float32)
-            if self.cfg.shadows:
-                start = time.perf_counter()
-                origins, directions, index = shading.shadow_rays(points, normals, position, np.float32(SHADOW_EPS))
-                lit_by[l, index[~self.scene.occluded(origins, directions, 0.999)]] = True
-                shadow_time += time.perf_counter() - start
-            else:
-                lit_by[l] = True  # the kernel still skips points facing away
-        positions = np.array([light.position for light in self.lights], np.float32).reshape(-1, 3)
-        colors = np.array([light.color for light in self.lights], np.float32).reshape(-1, 3)
-        color = shading.shade(points, normals, albedo, spec, shine, eye.astype(np.float32), positions, colors, lit_by,
-                              np.float32(self.ambient))
-        return color, shadow_time
+            passes = (shading.coarse_shadow_rays, shading.refined_shadow_rays) if step > 1 else (shading.refined_shadow_rays,)
+            for make_rays in passes:
+                origins, directions, index = make_rays(geom, points, normals, width, position, eps, step, status[l])
+                blocked = self.scene.occluded(origins, directions, 0.999)
+                status[l, index] = np.where(blocked, shading.SHADOWED, shading.LIT)
+        return status
 
     def _sensor(self, linear: np.ndarray, *, rng: np.random.Generator) -> np.ndarray:
         """Tone, noise and blur: (H, W, 3) float radiance -> uint8."""
-        img = np.clip(linear, 0.0, 1.0).astype(np.float32)
-        sigma = rng.uniform(*self.cfg.noise_std)
-        if sigma > 0:
-            img = img + np.float32(sigma) * rng.standard_normal(size=img.shape, dtype=np.float32)
+        sigma = float(rng.uniform(*self.cfg.noise_std))
+        img = shading.add_sensor_noise(linear, np.float32(sigma), int(rng.integers(0, 2**63 - 1)))
         if rng.uniform() < self.cfg.blur_prob:
             img = cv2.GaussianBlur(img, (0, 0), float(rng.uniform(*self.cfg.blur_sigma)))
         return (np.clip(img, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
-    def _instance_gt(self, placed: _Placed, K, T_w2c, width, height, depth, instance, amodal_bits, visib_bits) -> InstanceGT:
+    def _instance_gt(self, placed: _Placed, K, T_w2c, depth, instance, amodal_bits, visib_bits) -> InstanceGT:
         """Amodal silhouette on BOP's 3x canvas, visible mask by the depth test, and the counts."""
         s = placed.surface
         k = s.instance_id
+        height, width = depth.shape
         T_m2c = T_w2c @ s.T_world_model
-        cam = placed.vertices @ T_w2c[:3, :3].T + T_w2c[:3, 3]
+        cam = placed.vertices_model @ T_m2c[:3, :3].T + T_m2c[:3, 3]
         x_lo, y_lo, x_hi, y_hi = -width, -height, 2 * width - 1, 2 * height - 1
         if (cam[:, 2] > 1e-6).all():
             proj = cam[:, :2] / cam[:, 2:3] @ K[:2, :2].T + K[:2, 2]
             x_lo, y_lo = max(x_lo, int(np.floor(proj[:, 0].min())) - 1), max(y_lo, int(np.floor(proj[:, 1].min())) - 1)
             x_hi, y_hi = min(x_hi, int(np.ceil(proj[:, 0].max())) + 1), min(y_hi, int(np.ceil(proj[:, 1].max())) + 1)
-        empty = (-1, -1, -1, -1)
         if x_hi < x_lo or y_hi < y_lo:
-            return InstanceGT(k, s.obj_id, s.variant_id, s.is_target, T_m2c, empty, empty, 0, 0, 0, 0.0)
-        bw, bh = x_hi - x_lo + 1, y_hi - y_lo + 1
-        rays, us, vs = pixel_rays(K, bw, bh, x_lo, y_lo)
-        ui, vi = us.astype(np.int64), vs.astype(np.int64)
-        inside = (ui >= 0) & (ui < width) & (vi >= 0) & (vi < height)
-        seen_in_scene = np.zeros(len(ui), bool)
-        seen_in_scene[inside] = instance[vi[inside], ui[inside]] == k
-        # Where the scene's surface lies beyond the object's farthest point, no ray can meet the
-        # object (it would have been hit first): no amodal ray is needed there.
-        beyond = np.zeros(len(ui), bool)
-        beyond[inside] = depth[vi[inside], ui[inside]] > cam[:, 2].max() + 1e-6
-        silhouette = seen_in_scene.copy()
-        obj_depth = np.zeros(len(ui))
-        obj_depth[seen_in_scene] = depth[vi[seen_in_scene], ui[seen_in_scene]]
-        todo = np.flatnonzero(~seen_in_scene & ~beyond)
-        hits, _, _ = self._cast(T_w2c, rays[todo], placed.scene)
-        silhouette[todo[hits.hit]] = True
-        obj_depth[todo[hits.hit]] = hits.t[hits.hit]  # ray z = 1: the parameter is the z-depth
-        px_all = int(silhouette.sum())
-        bbox_obj = bbox_of(vi[silhouette], ui[silhouette])
-        in_img = silhouette & inside
-        ys, xs, d_obj = vi[in_img], ui[in_img], obj_depth[in_img]
-        d_scene = depth[ys, xs]
-        visible = visible_pixels(ys, xs, d_obj, d_scene, K, self.cfg.visib_delta)
-        bit = np.uint64(1) << np.uint64(k - 1)
-        amodal_bits[ys, xs] |= bit
-        visib_bits[ys[visible], xs[visible]] |= bit
-        px_visib = int(visible.sum())
-        return InstanceGT(k, s.obj_id, s.variant_id, s.is_target, T_m2c, bbox_obj, bbox_of(ys[visible], xs[visible]),
-                          px_all, int((d_scene > 0).sum()), px_visib, visib_fraction(px_visib, px_all))
+            return InstanceGT(k, s.obj_id, s.variant_id, s.is_target, T_m2c, EMPTY_BBOX, EMPTY_BBOX, 0, 0, 0, 0.0)
+        zbuf = amodal.object_depth(cam, placed.faces, np.asarray(K, np.float64), x_lo, y_lo, x_hi - x_lo + 1, y_hi - y_lo + 1)
+        px_all, px_valid, px_visib, box_all, box_visib = amodal.silhouette_gt(
+            np.linalg.inv(K), x_lo, y_lo, zbuf, depth, instance, k, self.cfg.visib_delta, amodal_bits, visib_bits)
+        return InstanceGT(k, s.obj_id, s.variant_id, s.is_target, T_m2c, _bop_bbox(box_all), _bop_bbox(box_visib),
+                          px_all, px_valid, px_visib, visib_fraction(px_visib, px_all))
+
+
+def _bop_bbox(corners: tuple[int, int, int, int]) -> tuple[int, int, int, int]:
+    """(x0, y0, x1, y1) inclusive corners -> BOP [x, y, w, h] with w = x1 - x0; empty when x1 < x0."""
+    x0, y0, x1, y1 = corners
+    return EMPTY_BBOX if x1 < x0 else (int(x0), int(y0), int(x1 - x0), int(y1 - y0))

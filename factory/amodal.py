@@ -1,0 +1,140 @@
+"""Amodal silhouettes and BOP visibility of one object in one view (numba kernels).
+
+The object alone is rasterised into a z-buffer over its projected bounding box on BOP's 3x
+canvas (the image plus a width/height margin on every side). Rasterising is the same test as
+casting the pixel's ray ``K^-1 [u, v, 1]`` against the object alone: a pixel belongs to a
+triangle when its centre lies inside the triangle's projection, and the z-depth there is the
+ray's hit on the triangle's plane (perspective-correct interpolation of 1/z), so it agrees with
+the ray-cast silhouette up to ties on shared edges — at a small fraction of the cost, since
+the object alone needs no BVH traversal per pixel. Triangles crossing the camera plane are
+clipped at ``Z_CLIP``. Visibility follows ``factory.gt``: a silhouette pixel is visible when
+``d_obj - d_scene <= delta`` (distances from the camera centre) or the scene depth is missing.
+"""
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+Z_CLIP = 1e-5  # metres: the near plane of the amodal pass; nothing closer is seen by a pixel ray
+
+
+@numba.njit(cache=True)
+def object_depth(cam_vertices, faces, K, x_lo, y_lo, box_w, box_h):
+    """(box_h, box_w) float64 z-depth of the object alone at the box's pixels (inf: not covered).
+
+    cam_vertices : (V, 3) float64 camera frame.  K : (3, 3) float64 intrinsics.
+    """
+    zbuf = np.full((box_h, box_w), np.inf)
+    n_vertices = cam_vertices.shape[0]
+    us, vs, izs = np.empty(n_vertices), np.empty(n_vertices), np.empty(n_vertices)
+    for i in range(n_vertices):
+        x, y, z = cam_vertices[i, 0], cam_vertices[i, 1], cam_vertices[i, 2]
+        izs[i] = 1.0 / z if z >= Z_CLIP else 0.0
+        us[i] = (K[0, 0] * x + K[0, 1] * y) * izs[i] + K[0, 2]
+        vs[i] = K[1, 1] * y * izs[i] + K[1, 2]
+    clipped = np.empty((4, 3))
+    for f in range(faces.shape[0]):
+        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+        front = (izs[a] > 0.0) + (izs[b] > 0.0) + (izs[c] > 0.0)
+        if front == 3:
+            _raster(us[a], vs[a], izs[a], us[b], vs[b], izs[b], us[c], vs[c], izs[c], x_lo, y_lo, zbuf)
+        elif front > 0:
+            n = _clip(cam_vertices[a], cam_vertices[b], cam_vertices[c], clipped)
+            for t in range(n - 2):
+                _raster_camera(clipped[0], clipped[t + 1], clipped[t + 2], K, x_lo, y_lo, zbuf)
+    return zbuf
+
+
+@numba.njit(cache=True, inline="always")
+def _clip(p0, p1, p2, out):
+    """The part of a camera-frame triangle with z >= Z_CLIP, as a fan of n corners in ``out``."""
+    n = 0
+    for c in range(3):
+        p = p0 if c == 0 else (p1 if c == 1 else p2)
+        q = p1 if c == 0 else (p2 if c == 1 else p0)
+        if p[2] >= Z_CLIP:
+            out[n] = p
+            n += 1
+        if (p[2] >= Z_CLIP) != (q[2] >= Z_CLIP):
+            s = (Z_CLIP - p[2]) / (q[2] - p[2])
+            out[n] = p + s * (q - p)
+            out[n, 2] = Z_CLIP
+            n += 1
+    return n
+
+
+@numba.njit(cache=True, inline="always")
+def _raster_camera(a, b, c, K, x_lo, y_lo, zbuf):
+    ia, ib, ic = 1.0 / a[2], 1.0 / b[2], 1.0 / c[2]
+    _raster((K[0, 0] * a[0] + K[0, 1] * a[1]) * ia + K[0, 2], K[1, 1] * a[1] * ia + K[1, 2], ia,
+            (K[0, 0] * b[0] + K[0, 1] * b[1]) * ib + K[0, 2], K[1, 1] * b[1] * ib + K[1, 2], ib,
+            (K[0, 0] * c[0] + K[0, 1] * c[1]) * ic + K[0, 2], K[1, 1] * c[1] * ic + K[1, 2], ic, x_lo, y_lo, zbuf)
+
+
+@numba.njit(cache=True, inline="always")
+def _raster(ua, va, iza, ub, vb, izb, uc, vc, izc, x_lo, y_lo, zbuf):
+    """Z-buffer one projected triangle (pixel coordinates, 1/z per corner) at the pixel centres it covers."""
+    box_h, box_w = zbuf.shape
+    area = (ub - ua) * (vc - va) - (vb - va) * (uc - ua)
+    if area == 0.0 or not np.isfinite(area):
+        return
+    x0 = max(int(np.ceil(min(ua, ub, uc))), x_lo)
+    x1 = min(int(np.floor(max(ua, ub, uc))), x_lo + box_w - 1)
+    y0 = max(int(np.ceil(min(va, vb, vc))), y_lo)
+    y1 = min(int(np.floor(max(va, vb, vc))), y_lo + box_h - 1)
+    inv_area = 1.0 / area
+    for y in range(y0, y1 + 1):
+        for x in range(x0, x1 + 1):
+            wa = ((ub - x) * (vc - y) - (vb - y) * (uc - x)) * inv_area
+            wb = ((uc - x) * (va - y) - (vc - y) * (ua - x)) * inv_area
+            wc = 1.0 - wa - wb
+            if wa < 0.0 or wb < 0.0 or wc < 0.0:
+                continue
+            z = 1.0 / (wa * iza + wb * izb + wc * izc)
+            if z < zbuf[y - y_lo, x - x_lo]:
+                zbuf[y - y_lo, x - x_lo] = z
+
+
+@numba.njit(cache=True)
+def silhouette_gt(Kinv, x_lo, y_lo, zbuf, depth, instance, k, delta, amodal_bits, visib_bits):
+    """Silhouette, visible mask and BOP counts of instance ``k``.
+
+    zbuf : (box_h, box_w) the object's own z-depth from ``object_depth``; pixels where the
+    scene's ray hit the object count as silhouette too. ORs bit ``k - 1`` into
+    ``amodal_bits`` / ``visib_bits`` at the in-image silhouette / visible pixels. Returns
+    (px_count_all, px_count_valid, px_count_visib, silhouette corners (x0, y0, x1, y1), visible
+    corners); x1 < x0 when empty.
+    """
+    height, width = depth.shape
+    box_h, box_w = zbuf.shape
+    bit = np.uint64(1) << np.uint64(k - 1)
+    px_all = px_valid = px_visib = 0
+    ax0, ay0, ax1, ay1 = 1 << 30, 1 << 30, -(1 << 30), -(1 << 30)
+    vx0, vy0, vx1, vy1 = 1 << 30, 1 << 30, -(1 << 30), -(1 << 30)
+    for j in range(box_h):
+        y = y_lo + j
+        for i in range(box_w):
+            x = x_lo + i
+            inside = 0 <= x < width and 0 <= y < height
+            d_obj = zbuf[j, i]
+            if inside and instance[y, x] == k:
+                d_obj = depth[y, x]
+            if d_obj == np.inf:
+                continue
+            px_all += 1
+            ax0, ay0, ax1, ay1 = min(ax0, x), min(ay0, y), max(ax1, x), max(ay1, y)
+            if not inside:
+                continue
+            amodal_bits[y, x] |= bit
+            d_scene = np.float64(depth[y, x])
+            if d_scene > 0:
+                px_valid += 1
+            rx = x * Kinv[0, 0] + y * Kinv[0, 1] + Kinv[0, 2]
+            ry = x * Kinv[1, 0] + y * Kinv[1, 1] + Kinv[1, 2]
+            rz = x * Kinv[2, 0] + y * Kinv[2, 1] + Kinv[2, 2]
+            length = np.sqrt(rx * rx + ry * ry + rz * rz)
+            if d_obj * length - d_scene * length <= delta or d_scene <= 0:
+                px_visib += 1
+                visib_bits[y, x] |= bit
+                vx0, vy0, vx1, vy1 = min(vx0, x), min(vy0, y), max(vx1, x), max(vy1, y)
+    return px_all, px_valid, px_visib, (ax0, ay0, ax1, ay1), (vx0, vy0, vx1, vy1)
