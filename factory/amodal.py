@@ -19,19 +19,38 @@ Z_CLIP = 1e-5  # metres: the near plane of the amodal pass; nothing closer is se
 
 
 @numba.njit(cache=True)
-def object_depth(cam_vertices, faces, K, x_lo, y_lo, box_w, box_h):
-    """(box_h, box_w) float64 z-depth of the object alone at the box's pixels (inf: not covered).
+def object_depth(vertices, faces, T_m2c, K, width, height):
+    """The z-depth of the object alone over its projected box on the 3x canvas.
 
-    cam_vertices : (V, 3) float64 camera frame.  K : (3, 3) float64 intrinsics.
+    vertices : (V, 3) float64 model frame; T_m2c : (4, 4); K : (3, 3) float64. The box is the
+    bounding box of the projected vertices plus one pixel, clipped to the canvas (all of the
+    canvas when a vertex lies behind the near plane). Returns (zbuf (box_h, box_w) float64,
+    inf where the object does not cover the pixel, x_lo, y_lo); the box is empty (0, 0) when the
+    object projects outside the canvas.
     """
-    zbuf = np.full((box_h, box_w), np.inf)
-    n_vertices = cam_vertices.shape[0]
+    n_vertices = vertices.shape[0]
+    cam = np.empty((n_vertices, 3))
     us, vs, izs = np.empty(n_vertices), np.empty(n_vertices), np.empty(n_vertices)
+    all_front = True
+    u_min = v_min = np.inf
+    u_max = v_max = -np.inf
     for i in range(n_vertices):
-        x, y, z = cam_vertices[i, 0], cam_vertices[i, 1], cam_vertices[i, 2]
+        for c in range(3):
+            cam[i, c] = T_m2c[c, 0] * vertices[i, 0] + T_m2c[c, 1] * vertices[i, 1] + T_m2c[c, 2] * vertices[i, 2] + T_m2c[c, 3]
+        x, y, z = cam[i, 0], cam[i, 1], cam[i, 2]
         izs[i] = 1.0 / z if z >= Z_CLIP else 0.0
+        all_front = all_front and z >= Z_CLIP
         us[i] = (K[0, 0] * x + K[0, 1] * y) * izs[i] + K[0, 2]
         vs[i] = K[1, 1] * y * izs[i] + K[1, 2]
+        u_min, u_max = min(u_min, us[i]), max(u_max, us[i])
+        v_min, v_max = min(v_min, vs[i]), max(v_max, vs[i])
+    x_lo, y_lo, x_hi, y_hi = -width, -height, 2 * width - 1, 2 * height - 1
+    if all_front:
+        x_lo, y_lo = max(x_lo, int(np.floor(u_min)) - 1), max(y_lo, int(np.floor(v_min)) - 1)
+        x_hi, y_hi = min(x_hi, int(np.ceil(u_max)) + 1), min(y_hi, int(np.ceil(v_max)) + 1)
+    zbuf = np.full((max(y_hi - y_lo + 1, 0), max(x_hi - x_lo + 1, 0)), np.inf)
+    if zbuf.size == 0:
+        return zbuf, x_lo, y_lo
     clipped = np.empty((4, 3))
     for f in range(faces.shape[0]):
         a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
@@ -39,10 +58,10 @@ def object_depth(cam_vertices, faces, K, x_lo, y_lo, box_w, box_h):
         if front == 3:
             _raster(us[a], vs[a], izs[a], us[b], vs[b], izs[b], us[c], vs[c], izs[c], x_lo, y_lo, zbuf)
         elif front > 0:
-            n = _clip(cam_vertices[a], cam_vertices[b], cam_vertices[c], clipped)
+            n = _clip(cam[a], cam[b], cam[c], clipped)
             for t in range(n - 2):
                 _raster_camera(clipped[0], clipped[t + 1], clipped[t + 2], K, x_lo, y_lo, zbuf)
-    return zbuf
+    return zbuf, x_lo, y_lo
 
 
 @numba.njit(cache=True, inline="always")
@@ -75,13 +94,16 @@ def _raster_camera(a, b, c, K, x_lo, y_lo, zbuf):
 def _raster(ua, va, iza, ub, vb, izb, uc, vc, izc, x_lo, y_lo, zbuf):
     """Z-buffer one projected triangle (pixel coordinates, 1/z per corner) at the pixel centres it covers."""
     box_h, box_w = zbuf.shape
+    x0 = max(np.ceil(min(ua, ub, uc)), x_lo)
+    x1 = min(np.floor(max(ua, ub, uc)), x_lo + box_w - 1)
+    y0 = max(np.ceil(min(va, vb, vc)), y_lo)
+    y1 = min(np.floor(max(va, vb, vc)), y_lo + box_h - 1)
+    if x0 > x1 or y0 > y1:
+        return  # no pixel centre in reach (most triangles of a finely tessellated object)
+    x0, x1, y0, y1 = int(x0), int(x1), int(y0), int(y1)
     area = (ub - ua) * (vc - va) - (vb - va) * (uc - ua)
     if area == 0.0 or not np.isfinite(area):
         return
-    x0 = max(int(np.ceil(min(ua, ub, uc))), x_lo)
-    x1 = min(int(np.floor(max(ua, ub, uc))), x_lo + box_w - 1)
-    y0 = max(int(np.ceil(min(va, vb, vc))), y_lo)
-    y1 = min(int(np.floor(max(va, vb, vc))), y_lo + box_h - 1)
     inv_area = 1.0 / area
     for y in range(y0, y1 + 1):
         for x in range(x0, x1 + 1):

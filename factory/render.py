@@ -89,7 +89,7 @@ class Light:
 class _Placed:
     surface: Surface
     vertices: np.ndarray  # (V, 3) float32 world
-    vertices_model: np.ndarray  # (V, 3) float64 own frame (the amodal pass rasterises from these)
+    vertices_model: np.ndarray  # (V, 3) float64 own frame (the amodal pass rasterises these)
     faces: np.ndarray  # (F, 3) int64
 
 
@@ -247,15 +247,8 @@ class SceneRenderer:
         k = s.instance_id
         height, width = depth.shape
         T_m2c = T_w2c @ s.T_world_model
-        cam = placed.vertices_model @ T_m2c[:3, :3].T + T_m2c[:3, 3]
-        x_lo, y_lo, x_hi, y_hi = -width, -height, 2 * width - 1, 2 * height - 1
-        if (cam[:, 2] > 1e-6).all():
-            proj = cam[:, :2] / cam[:, 2:3] @ K[:2, :2].T + K[:2, 2]
-            x_lo, y_lo = max(x_lo, int(np.floor(proj[:, 0].min())) - 1), max(y_lo, int(np.floor(proj[:, 1].min())) - 1)
-            x_hi, y_hi = min(x_hi, int(np.ceil(proj[:, 0].max())) + 1), min(y_hi, int(np.ceil(proj[:, 1].max())) + 1)
-        if x_hi < x_lo or y_hi < y_lo:
-            return InstanceGT(k, s.obj_id, s.variant_id, s.is_target, T_m2c, EMPTY_BBOX, EMPTY_BBOX, 0, 0, 0, 0.0)
-        zbuf = amodal.object_depth(cam, placed.faces, np.asarray(K, np.float64), x_lo, y_lo, x_hi - x_lo + 1, y_hi - y_lo + 1)
+        zbuf, x_lo, y_lo = amodal.object_depth(placed.vertices_model, placed.faces, T_m2c, np.asarray(K, np.float64),
+                                               width, height)
         px_all, px_valid, px_visib, box_all, box_visib = amodal.silhouette_gt(
             np.linalg.inv(K), x_lo, y_lo, zbuf, depth, instance, k, self.cfg.visib_delta, amodal_bits, visib_bits)
         return InstanceGT(k, s.obj_id, s.variant_id, s.is_target, T_m2c, _bop_bbox(box_all), _bop_bbox(box_visib),
