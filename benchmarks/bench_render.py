@@ -1,8 +1,10 @@
 """Scene and renderer speed on the embedded default at 640 x 480, per stage, one core.
 
 Baseline in the same run: pybullet's TinyRenderer ``getCameraImage`` (depth + segmentation
-only, no shadows, no amodal masks, no GT) on the same scene and cameras.
+only, no shadows, no amodal masks, no GT) on the same scene and cameras; and, for the adaptive
+shadow rays, the same views with a shadow ray per pixel.
 """
+import dataclasses
 import os
 import time
 
@@ -31,7 +33,24 @@ def sources(n_variants: int = 2) -> list[TargetSource]:
     return out
 
 
-def bench_scene(targets, distractors, n_targets: int, n_distractors: int, seed: int) -> dict:
+def exact_shadows(scene, frames, seed: int) -> tuple[float, float]:
+    """The same views with a shadow ray per pixel (shadow_step=1): ms/frame, and the fraction of
+    pixels where the adaptive frames differ from them by more than 2 grey levels."""
+    adaptive_cfg, timings = scene.renderer.cfg, scene.timings
+    scene.renderer.cfg, scene.timings = dataclasses.replace(adaptive_cfg, shadow_step=1), {}
+    try:
+        stream = scene.frames(rng=derive_rng(seed, "bench-frames", 0))
+        next(stream)
+        start = time.perf_counter()
+        exact = list(stream)
+        seconds = time.perf_counter() - start
+    finally:
+        scene.renderer.cfg, scene.timings = adaptive_cfg, timings
+    wrong = [np.abs(a.rgb.astype(int) - b.rgb).max(-1) > 2 for a, b in zip(frames, exact)]
+    return seconds / len(exact) * 1000, float(np.mean(wrong))
+
+
+def bench_scene(targets, distractors, n_targets: int, n_distractors: int, seed: int, compare_exact: bool = False) -> dict:
     scene_cfg = SceneConfig(n_targets=n_targets, n_distractors=n_distractors)
     camera = CameraConfig(n_views=N_VIEWS + 1)  # the first view also loads the compiled kernels
     render = RenderConfig()
@@ -54,7 +73,8 @@ def bench_scene(targets, distractors, n_targets: int, n_distractors: int, seed: 
     for T_w2c in scene.views[1:]:
         tiny.append(render_tiny(surfaces, scene.K, T_w2c, camera.width, camera.height)[2])
     n = len(frames)
-    return {"build": build, "physics": physics, "first_ms": first * 1000,
+    exact_ms, wrong = exact_shadows(scene, frames, seed) if compare_exact else (None, None)
+    return {"exact_ms": exact_ms, "exact_wrong": wrong, "build": build, "physics": physics, "first_ms": first * 1000,
             "per_frame_ms": render_seconds / n * 1000, "stages_ms": {k: v / n * 1000 for k, v in timings.items()},
             "tiny_ms": float(np.median(tiny)) * 1000, "kept": len(scene.objects), "summary": scene.drop_summary,
             "visible_targets": np.mean([sum(g.visib_fract > 0 for g in f.instances if g.is_target) for f in frames])}
@@ -68,7 +88,7 @@ def main() -> None:
     print(f"prepared 7 household objects with 2 variants each in {time.perf_counter() - start:.1f} s")
     distractors = distractor_objects(n_random_urdfs=40)
     for n_targets, n_distractors in ((7, 6), (20, 10)):
-        result = bench_scene(targets, distractors, n_targets, n_distractors, seed=1)
+        result = bench_scene(targets, distractors, n_targets, n_distractors, seed=1, compare_exact=n_targets == 7)
         stages = ", ".join(f"{k} {v:.1f}" for k, v in result["stages_ms"].items())
         print(f"\n{n_targets} targets + {n_distractors} distractors ({result['summary']}; "
               f"{result['visible_targets']:.1f} targets visible per view), {N_VIEWS} views at 640 x 480:")
@@ -77,5 +97,7 @@ def main() -> None:
         print(f"  full-GT frame: {result['per_frame_ms']:.0f} ms/frame/core  ({1000 / result['per_frame_ms']:.1f} frames/s/core)")
         if n_targets == 7:
             print(f"  the first view of a process, which also loads the compiled kernels: {result['first_ms']:.0f} ms")
+            print(f"  with a shadow ray per pixel (render.shadow_step=1): {result['exact_ms']:.0f} ms/frame; the adaptive"
+                  f" shadows differ from it by > 2 grey levels on {100 * result['exact_wrong']:.3f} % of pixels")
         print(f"  baseline pybullet TinyRenderer getCameraImage (depth + segmentation only): {result['tiny_ms']:.0f} ms/frame"
               f"  -> ours / TinyRenderer = {result['per_frame_ms'] / result['tiny_ms']:.2f}x")

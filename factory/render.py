@@ -110,18 +110,12 @@ def rotate(R: np.ndarray, v: np.ndarray) -> np.ndarray:
     return np.einsum("ck,nk->nc", R, v)
 
 
-def pixel_rays(K: np.ndarray, width: int, height: int, x0: int = 0, y0: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Camera-frame rays ``K^-1 [u, v, 1]`` (z = 1) for the pixel block starting at (x0, y0).
-
-    Returns (rays (h*w, 3), us (h*w,), vs (h*w,)) with row-major pixel order.
-    """
+def pixel_rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(height * width, 3) float32 camera-frame rays ``K^-1 [u, v, 1]`` (z = 1), row-major pixels."""
     Kinv = np.linalg.inv(K).astype(np.float32)
-    u = np.arange(x0, x0 + width, dtype=np.float32)
-    v = np.arange(y0, y0 + height, dtype=np.float32)
-    rays = (u[None, :, None] * Kinv[:, 0] + v[:, None, None] * Kinv[:, 1] + Kinv[:, 2]).reshape(-1, 3)
-    us = np.broadcast_to(u[None, :], (height, width)).ravel()
-    vs = np.broadcast_to(v[:, None], (height, width)).ravel()
-    return rays, us, vs
+    u = np.arange(width, dtype=np.float32)
+    v = np.arange(height, dtype=np.float32)
+    return (u[None, :, None] * Kinv[:, 0] + v[:, None, None] * Kinv[:, 1] + Kinv[:, 2]).reshape(-1, 3)
 
 
 class SceneRenderer:
@@ -155,21 +149,21 @@ class SceneRenderer:
     def _frame_rays(self, K: np.ndarray, width: int, height: int) -> np.ndarray:
         key = (np.asarray(K, np.float64).tobytes(), width, height)
         if key not in self._rays:
-            self._rays = {key: pixel_rays(K, width, height)[0]}
+            self._rays = {key: pixel_rays(K, width, height)}
         return self._rays[key]
 
-    def _cast(self, T_w2c: np.ndarray, rays_cam: np.ndarray, scene: RayScene):
+    def _cast(self, T_w2c: np.ndarray, rays_cam: np.ndarray):
         R_c2w = T_w2c[:3, :3].T
         eye = -R_c2w @ T_w2c[:3, 3]
         dirs = rotate(R_c2w.astype(np.float32), rays_cam)
         origins = np.empty_like(dirs)
         origins[:] = eye
-        return scene.first_hits(origins, dirs), eye, dirs
+        return self.scene.first_hits(origins, dirs), eye, dirs
 
     def instances_seen(self, K: np.ndarray, T_w2c: np.ndarray, width: int, height: int, step: int = 8) -> set[int]:
         """Instance ids hit by a sparse grid of primary rays (a cheap visibility test for views)."""
         rays = self._frame_rays(K, width, height).reshape(height, width, 3)[step // 2::step, step // 2::step].reshape(-1, 3)
-        hits, _, _ = self._cast(T_w2c, rays, self.scene)
+        hits, _, _ = self._cast(T_w2c, rays)
         geoms = np.unique(hits.geom[hits.hit])
         return {self.placed[g].surface.instance_id for g in geoms if self.placed[g].surface.instance_id > 0}
 
@@ -178,7 +172,7 @@ class SceneRenderer:
         """One view: rgb, depth, instance ids, canonical xyz, masks and the BOP GT of every object."""
         clock = time.perf_counter
         t0 = clock()
-        hits, eye, dirs = self._cast(T_w2c, self._frame_rays(K, width, height), self.scene)
+        hits, eye, dirs = self._cast(T_w2c, self._frame_rays(K, width, height))
         t1 = clock()
         eye32 = eye.astype(np.float32)
         depth, instance, xyz, points, normals, albedo = shading.surface_attributes(
