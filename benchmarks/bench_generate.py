@@ -1,7 +1,8 @@
 """forge-generate at scale: 1 vs 2 workers on one workload, bytes per frame against BOP files,
 the share of shard time spent writing, memory of a worker over a long shard, driver overhead.
 
-Sizes: BENCH_GEN_VIEWS (default 10 views per scene, 4 shards of 1 scene, 640 x 480) and
+Sizes: BENCH_GEN_VIEWS (default 10 views per scene) and BENCH_GEN_SHARDS (default 8 shards of
+1 scene; 640 x 480) and
 BENCH_MEMORY_FRAMES (default 1000 frames in one shard, render=fast, 3 targets + 2 distractors).
 """
 import json
@@ -18,6 +19,7 @@ from hydra import compose, initialize_config_dir
 from jobs.common import CONF_DIR
 
 VIEWS = int(os.environ.get("BENCH_GEN_VIEWS", "10"))
+SHARDS = int(os.environ.get("BENCH_GEN_SHARDS", "8"))
 MEMORY_FRAMES = int(os.environ.get("BENCH_MEMORY_FRAMES", "1000"))
 
 
@@ -32,7 +34,7 @@ def settings_for(run_dir: str, *overrides: str):
 def timed_run(run_dir: str, workers: int) -> dict:
     from jobs.generate import generate
 
-    settings, cluster = settings_for(run_dir, "run.n_shards=4", "run.scenes_per_shard=1", f"camera.n_views={VIEWS}",
+    settings, cluster = settings_for(run_dir, f"run.n_shards={SHARDS}", "run.scenes_per_shard=1", f"camera.n_views={VIEWS}",
                                      "run.n_variants=2", "run.variant_chunk=2", f"cluster.num_cpus={workers}")
     return generate(settings, cluster)
 
@@ -99,7 +101,7 @@ def main() -> None:
         print(f"\nshards stage, {two['frames_this_run']} frames at 640 x 480 ({VIEWS} views per scene, 7 + 6 objects):")
         print(f"  1 worker: {fps1:.2f} frames/s   2 workers: {fps2:.2f} frames/s   scaling {fps2 / fps1:.2f}x (target >= 1.8x)")
         sums = {name: [json.loads((tmp / name / "shards" / f"{i:06d}.commit.json").read_text())["checksums"]
-                       for i in range(4)] for name in ("one", "two")}
+                       for i in range(SHARDS)] for name in ("one", "two")}
         print(f"  1-worker and 2-worker runs byte-identical (all array checksums): {sums['one'] == sums['two']}")
         records = [json.loads(p.read_text()) for p in (tmp / "two" / "shards").glob("*.commit.json")]
         write = sum(r["timings"]["write"] for r in records)
