@@ -7,13 +7,14 @@ triangle when its centre lies inside the triangle's projection, and the z-depth 
 ray's hit on the triangle's plane (perspective-correct interpolation of 1/z), so it agrees with
 the ray-cast silhouette up to ties on shared edges — at a small fraction of the cost, since
 the object alone needs no BVH traversal per pixel. Triangles crossing the camera plane are
-clipped at ``Z_CLIP``. Visibility follows ``factory.gt``: a silhouette pixel is visible when
-``d_obj - d_scene <= delta`` (distances from the camera centre) or the scene depth is missing.
+clipped at ``Z_CLIP``. Visibility is ``factory.gt.visible``.
 """
 from __future__ import annotations
 
 import numba
 import numpy as np
+
+from factory.gt import ray_length, visible
 
 Z_CLIP = 1e-5  # metres: the near plane of the amodal pass; nothing closer is seen by a pixel ray
 
@@ -151,11 +152,7 @@ def silhouette_gt(Kinv, x_lo, y_lo, zbuf, depth, instance, k, delta, amodal_bits
             d_scene = np.float64(depth[y, x])
             if d_scene > 0:
                 px_valid += 1
-            rx = x * Kinv[0, 0] + y * Kinv[0, 1] + Kinv[0, 2]
-            ry = x * Kinv[1, 0] + y * Kinv[1, 1] + Kinv[1, 2]
-            rz = x * Kinv[2, 0] + y * Kinv[2, 1] + Kinv[2, 2]
-            length = np.sqrt(rx * rx + ry * ry + rz * rz)
-            if d_obj * length - d_scene * length <= delta or d_scene <= 0:
+            if visible(d_obj, d_scene, ray_length(Kinv, x, y), delta):
                 px_visib += 1
                 visib_bits[y, x] |= bit
                 vx0, vy0, vx1, vy1 = min(vx0, x), min(vy0, y), max(vx1, x), max(vy1, y)

@@ -6,6 +6,7 @@ camera centre, not z) or the scene depth is missing there.
 """
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 EMPTY_BBOX = (-1, -1, -1, -1)
@@ -24,19 +25,20 @@ def bbox_from_mask(mask: np.ndarray) -> tuple[int, int, int, int]:
     return bbox_of(ys, xs)
 
 
-def ray_lengths(K: np.ndarray, ys: np.ndarray, xs: np.ndarray) -> np.ndarray:
+@numba.njit(cache=True, inline="always")
+def ray_length(Kinv: np.ndarray, x: float, y: float) -> float:
     """Length of ``K^-1 [x, y, 1]``: multiplies z-depth into distance from the camera centre."""
-    Kinv = np.linalg.inv(K)
-    rays = np.einsum("ck,kn->cn", Kinv, np.stack([xs, ys, np.ones_like(xs)]).astype(np.float64))
-    return np.sqrt(np.einsum("cn,cn->n", rays, rays))
+    rx = x * Kinv[0, 0] + y * Kinv[0, 1] + Kinv[0, 2]
+    ry = x * Kinv[1, 0] + y * Kinv[1, 1] + Kinv[1, 2]
+    rz = x * Kinv[2, 0] + y * Kinv[2, 1] + Kinv[2, 2]
+    return np.sqrt(rx * rx + ry * ry + rz * rz)
 
 
-def visible_pixels(ys: np.ndarray, xs: np.ndarray, depth_obj: np.ndarray, depth_scene: np.ndarray, K: np.ndarray,
-                   delta: float) -> np.ndarray:
-    """BOP's visibility test at silhouette pixels (ys, xs): z-depths of the object alone and of
-    the scene there (metres, 0 = missing) -> (N,) bool visible."""
-    scale = ray_lengths(K, ys, xs)
-    return (depth_obj * scale - depth_scene * scale <= delta) | (depth_scene <= 0)
+@numba.njit(cache=True, inline="always")
+def visible(depth_obj: float, depth_scene: float, length: float, delta: float) -> bool:
+    """BOP's visibility test at one silhouette pixel: z-depths of the object alone and of the
+    scene there (metres, 0 = missing), the pixel's ``ray_length``."""
+    return depth_obj * length - depth_scene * length <= delta or depth_scene <= 0
 
 
 def visib_fraction(px_count_visib: int, px_count_all: int) -> float:

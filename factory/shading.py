@@ -171,11 +171,11 @@ def _surface_attributes(geom, prim, u, v, t, directions, eye, faces, face_start,
                 for k in range(3):
                     xyz_out[i, k] = w0 * xyz[a, k] + w1 * xyz[b, k] + w2 * xyz[c, k]
         mode = albedo_mode[g]
-        if mode == 2:
+        if mode == ALBEDO_TEXTURE:
             tu = w0 * corner_uv[f, 0, 0] + w1 * corner_uv[f, 1, 0] + w2 * corner_uv[f, 2, 0]
             tv = w0 * corner_uv[f, 0, 1] + w1 * corner_uv[f, 1, 1] + w2 * corner_uv[f, 2, 1]
             _bilinear(texels, tex_start[g], tex_h[g], tex_w[g], tu, tv, albedo, i)
-        elif mode == 1:
+        elif mode == ALBEDO_VERTEX:
             for k in range(3):
                 albedo[i, k] = w0 * vertex_colors[a, k] + w1 * vertex_colors[b, k] + w2 * vertex_colors[c, k]
         else:
@@ -241,19 +241,19 @@ def refined_shadow_rays(geom, points, normals, width, light, eps, step, status):
         for x in range(width):
             i = y * width + x
             g = geom[i]
-            if g < 0 or status[i] != 0:
+            if g < 0 or status[i] != UNKNOWN:
                 continue
             x0 = (x // step) * step
             x1 = x0 + step
-            agreed = 0
+            agreed = UNKNOWN
             if y1 < height and x1 < width:
                 c00, c01 = y0 * width + x0, y0 * width + x1
                 c10, c11 = y1 * width + x0, y1 * width + x1
                 s = status[c00]
-                if (s == 1 or s == 2) and status[c01] == s and status[c10] == s and status[c11] == s and \
+                if (s == LIT or s == SHADOWED) and status[c01] == s and status[c10] == s and status[c11] == s and \
                         geom[c00] == g and geom[c01] == g and geom[c10] == g and geom[c11] == g:
                     agreed = s
-            if agreed != 0 and _faces_light(i, points, normals, light):
+            if agreed != UNKNOWN and _faces_light(i, points, normals, light):
                 status[i] = agreed
             else:
                 m = _emit(i, points, normals, light, eps, status, origins, directions, index, m)
@@ -270,7 +270,7 @@ def _faces_light(i, points, normals, light):
 def _emit(i, points, normals, light, eps, status, origins, directions, index, m):
     """Append pixel i's shadow ray (origin stepped off along the normal), or mark it facing away."""
     if not _faces_light(i, points, normals, light):
-        status[i] = 3
+        status[i] = FACING_AWAY
         return m
     for c in range(3):
         origins[m, c] = points[i, c] + normals[i, c] * eps
@@ -303,7 +303,7 @@ def shade(geom, points, normals, albedo, specular, shininess, eye, light_positio
         sr = sg = sb = zero
         ks, shine = specular[g], shininess[g]
         for l in range(light_positions.shape[0]):
-            if status[l, i] != 1:
+            if status[l, i] != LIT:
                 continue
             lx, ly, lz = light_positions[l, 0] - px, light_positions[l, 1] - py, light_positions[l, 2] - pz
             d = np.sqrt(lx * lx + ly * ly + lz * lz) + tiny

@@ -1,6 +1,6 @@
 import numpy as np
 
-from factory.gt import EMPTY_BBOX, bbox_from_mask, ray_lengths, visib_fraction, visible_pixels
+from factory.gt import EMPTY_BBOX, bbox_from_mask, ray_length, visib_fraction, visible
 
 
 def test_bbox_has_no_plus_one_and_empty_is_minus_one():
@@ -11,18 +11,15 @@ def test_bbox_has_no_plus_one_and_empty_is_minus_one():
 
 
 def test_visibility_uses_distance_not_z():
-    K = np.array([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]])
-    ys, xs = np.array([50, 50]), np.array([50, 100])
-    vis = visible_pixels(ys, xs, np.full(2, 1.0045), np.full(2, 1.0), K, delta=0.005)  # 4.5 mm behind in z
-    assert vis[0]  # on axis: distance difference 4.5 mm
-    assert not vis[1]  # 26.6 deg off axis: distance difference 5.03 mm
-    assert np.isclose(ray_lengths(K, np.array([50]), np.array([100]))[0], np.sqrt(1.25))
+    Kinv = np.linalg.inv(np.array([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]]))
+    on_axis, off_axis = ray_length(Kinv, 50.0, 50.0), ray_length(Kinv, 100.0, 50.0)
+    assert np.isclose(on_axis, 1.0) and np.isclose(off_axis, np.sqrt(1.25))
+    assert visible(1.0045, 1.0, on_axis, 0.005)  # 4.5 mm behind in z, on axis: 4.5 mm in distance
+    assert not visible(1.0045, 1.0, off_axis, 0.005)  # 26.6 deg off axis: 5.03 mm in distance
 
 
 def test_missing_scene_depth_counts_as_visible():
-    K = np.eye(3)
-    vis = visible_pixels(np.array([0, 1]), np.array([1, 0]), np.full(2, 2.0), np.zeros(2), K, delta=0.005)
-    assert vis.all()
+    assert visible(2.0, 0.0, ray_length(np.eye(3), 1.0, 0.0), 0.005)
 
 
 def test_visib_fraction_of_nothing_is_zero():
