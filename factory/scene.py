@@ -54,11 +54,17 @@ class TargetSource:
     """A target object as the scene sees it: its canonical model and a way to get variants.
 
     variant_vertices(variant_id) -> (V, 3) float64, the variant's vertices (same faces).
+    usable: the variant ids scenes may place (those that passed the deformation quality check;
+        None: all ``n_variants``). With none usable, scenes place the canonical model.
     """
 
     canonical: ObjectModel
     n_variants: int
     variant_vertices: Callable[[int], np.ndarray]
+    usable: Optional[tuple[int, ...]] = None
+
+    def usable_variants(self) -> Sequence[int]:
+        return range(self.n_variants) if self.usable is None else self.usable
 
 
 @dataclass(frozen=True)
@@ -101,7 +107,8 @@ def _choose_targets(targets: Sequence[TargetSource], n: int, *, rng: np.random.G
     picks = []
     for index in order[:n]:
         source = targets[index]
-        variant = int(rng.integers(source.n_variants)) if source.n_variants > 0 else -1
+        variants = source.usable_variants()
+        variant = int(variants[rng.integers(len(variants))]) if len(variants) else -1
         picks.append((source, variant))
     return picks
 

@@ -178,6 +178,18 @@ def variant_chunk_task(settings: Settings, obj_id: int, chunk_index: int) -> dic
                                [v.stats.to_dict() for v in variants])
 
 
+def _report_failed_variants(location: Location, obj_ids: list[int]) -> None:
+    """Warn about variants that missed the deformation quality limits: scenes do not place them."""
+    for obj_id in obj_ids:
+        stats = StoredObject(location, obj_id).variant_stats()
+        failed = [s for s in stats if not s["passed"]]
+        if failed:
+            limits = sorted({v for s in failed for v in s["violations"]})
+            fallback = "; none passed: scenes place the canonical model" if len(failed) == len(stats) else ""
+            log.warning("object %d: %d of %d variants missed the deformation limits (%s) and are not placed in "
+                        "scenes%s", obj_id, len(failed), len(stats), ", ".join(limits), fallback)
+
+
 _WORKER_CACHE: dict = {}
 
 
@@ -190,8 +202,9 @@ def _scene_inputs(settings: Settings):
         targets = []
         for obj_id in stored_object_ids(location):
             stored = StoredObject(location, obj_id)
+            passed = tuple(i for i, stats in enumerate(stored.variant_stats()) if stats["passed"])
             targets.append(TargetSource(canonical=stored.model, n_variants=stored.n_variants,
-                                        variant_vertices=stored.variant_vertices))
+                                        variant_vertices=stored.variant_vertices, usable=passed))
         _WORKER_CACHE.clear()
         _WORKER_CACHE[key] = (targets, load_distractors(settings.objects.distractors), ShapeCache())
     return _WORKER_CACHE[key]
@@ -337,6 +350,7 @@ def generate(settings: Settings, cluster: ClusterConfig) -> dict:
                 if not variant_chunk_done(store.location, m.obj_id, c)]
         run_tasks(ray, variants, todo, max_in_flight=in_flight, desc="variants", unit="chunk",
                   on_result=lambda r, bar: None, heartbeat=heartbeat)
+        _report_failed_variants(store.location, [m.obj_id for m in loaded.models])
         states = store.shard_states()
         todo = [(settings_ref, s.shard_id, lock) for s in states if s.state != "committed"]
         skipped = len(states) - len(todo)

@@ -124,15 +124,15 @@ def test_second_driver_is_refused(reference):
         (run_dir / schema.LOCK).unlink(missing_ok=True)
 
 
-def test_task_without_ray_writes_the_same_shard(reference, tmp_path):
+def prepared_run(run_dir: Path, *overrides: str):
+    """A run store with its objects and variants committed, without Ray; returns its settings."""
     from hydra import compose, initialize_config_dir
 
     from jobs import generate as gen
     from jobs.common import CONF_DIR
 
-    ref_dir, _ = reference
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose(config_name="generate", overrides=[f"run_dir={tmp_path / 'run'}", *SMALL])
+        cfg = compose(config_name="generate", overrides=[f"run_dir={run_dir}", *SMALL, *overrides])
     settings, _ = gen.settings_from(cfg)
     store = gen.RunStore(settings.run_dir)
     store.create_or_check(settings.identity(), seed=settings.seed, plan={"n_shards": 2}, package_version="test")
@@ -141,8 +141,30 @@ def test_task_without_ray_writes_the_same_shard(reference, tmp_path):
         for chunk in range(2):
             gen.variant_chunk_task(settings, model.obj_id, chunk)
     gen._WORKER_CACHE.clear()
-    manifest = gen.shard_task(settings, 1)
+    return settings
+
+
+def test_task_without_ray_writes_the_same_shard(reference, tmp_path):
+    from jobs import generate as gen
+
+    ref_dir, _ = reference
+    manifest = gen.shard_task(prepared_run(tmp_path / "run"), 1)
     assert manifest["status"] == "committed", manifest
     ours = json.loads((tmp_path / "run" / schema.shard_commit(1)).read_text())["checksums"]
     theirs = json.loads((ref_dir / schema.shard_commit(1)).read_text())["checksums"]
     assert ours == theirs
+
+
+def test_variants_that_miss_the_quality_limits_are_not_placed(tmp_path, caplog):
+    from jobs import generate as gen
+
+    settings = prepared_run(tmp_path / "run", "deform.limits.max_edge_strain=0.0", "deform.max_attempts=1")
+    with caplog.at_level("WARNING", logger="poseforge.generate"):
+        location = gen.Location(settings.run_dir)
+        gen._report_failed_variants(location, gen.stored_object_ids(location))
+    assert "2 of 2 variants missed the deformation limits (edge_strain_max)" in caplog.text
+    assert "scenes place the canonical model" in caplog.text
+    assert gen.shard_task(settings, 0)["status"] == "committed"
+    placed = zarr.open_group(str(tmp_path / "run" / schema.shard_group(0)), mode="r")["instances/variant_id"][...]
+    targets = zarr.open_group(str(tmp_path / "run" / schema.shard_group(0)), mode="r")["instances/is_target"][...]
+    assert len(placed[targets]) > 0 and (placed[targets] == -1).all()

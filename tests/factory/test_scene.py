@@ -1,0 +1,28 @@
+"""Scene composition: which targets and variants a scene places."""
+import numpy as np
+
+from factory.scene import TargetSource, _choose_targets
+from tests.factory.render_helpers import mesh_model
+import trimesh
+
+
+def source(obj_id: int, n_variants: int, usable=None) -> TargetSource:
+    model = mesh_model(trimesh.creation.box((0.05, 0.05, 0.05)), obj_id=obj_id)
+    return TargetSource(model, n_variants, lambda i: model.vertices, usable)
+
+
+def test_every_object_once_before_repeats_and_only_usable_variants():
+    targets = [source(1, 4, usable=(1, 3)), source(2, 4), source(3, 4, usable=())]
+    picks = [_choose_targets(targets, 6, rng=np.random.default_rng(seed)) for seed in range(40)]
+    for scene in picks:
+        assert sorted(s.canonical.obj_id for s, _ in scene[:3]) == [1, 2, 3]
+    chosen = {obj_id: {v for scene in picks for s, v in scene if s.canonical.obj_id == obj_id} for obj_id in (1, 2, 3)}
+    assert chosen == {1: {1, 3}, 2: {0, 1, 2, 3}, 3: {-1}}  # none usable: the canonical model
+
+
+def test_all_usable_draws_as_without_the_filter():
+    plain = [source(1, 5), source(2, 3)]
+    listed = [source(1, 5, usable=tuple(range(5))), source(2, 3, usable=(0, 1, 2))]
+    a = _choose_targets(plain, 7, rng=np.random.default_rng(4))
+    b = _choose_targets(listed, 7, rng=np.random.default_rng(4))
+    assert [(s.canonical.obj_id, v) for s, v in a] == [(s.canonical.obj_id, v) for s, v in b]
