@@ -21,6 +21,7 @@ from factory.rng import derive_rng
 from factory.scene import SceneConfig, TargetSource, build_scene
 
 N_VIEWS = int(os.environ.get("BENCH_VIEWS", "6"))
+DEFAULT_VIEWS = CameraConfig().n_views
 
 
 def sources(n_variants: int = 2) -> list[TargetSource]:
@@ -95,6 +96,8 @@ def main() -> None:
         print(f"  physics per scene: {result['physics']:.2f} s; whole scene build (physics, views, BVH): {result['build']:.2f} s")
         print(f"  stages, ms/frame: {stages}")
         print(f"  full-GT frame: {result['per_frame_ms']:.0f} ms/frame/core  ({1000 / result['per_frame_ms']:.1f} frames/s/core)")
+        with_scene = result['per_frame_ms'] + result['build'] * 1000 / DEFAULT_VIEWS
+        print(f"  with its share of the scene build at {DEFAULT_VIEWS} views a scene: {with_scene:.0f} ms/frame/core")
         if n_targets == 7:
             print(f"  the first view of a process, which also loads the compiled kernels: {result['first_ms']:.0f} ms")
             print(f"  with a shadow ray per pixel (render.shadow_step=1): {result['exact_ms']:.0f} ms/frame; the adaptive"
