@@ -21,7 +21,7 @@ from storage.location import Location
 
 def _create(group, name: str, data: np.ndarray, chunks=None) -> None:
     array = group.create_array(name, shape=data.shape, dtype=data.dtype, chunks=chunks or data.shape,
-                               compressors=schema.compressor(data.dtype), fill_value=0)
+                               compressors=schema.compressor(), fill_value=0)
     array[...] = data
 
 
@@ -51,7 +51,7 @@ def write_canonical(location: Location, model: ObjectModel, xyz_color: np.ndarra
     n_vertices = len(model.vertices)
     if n_variants > 0:
         group.create_array("variants", shape=(n_variants, n_vertices, 3), chunks=(chunk, n_vertices, 3),
-                           dtype="float64", compressors=schema.compressor(np.dtype("float64")), fill_value=0.0)
+                           dtype="float64", compressors=schema.compressor(), fill_value=0.0)
     record = {"obj_id": model.obj_id, "name": model.name, "n_vertices": n_vertices, "n_faces": len(model.faces),
               "n_variants": n_variants, "report": report or {}}
     location.write_json(schema.object_commit(model.obj_id), record)

@@ -57,10 +57,15 @@ CODECS = ("lz4", "zstd")
 DEFAULT_CODEC, DEFAULT_CLEVEL = "lz4", 5  # make bench: under half zstd 3's write time, ~25 % larger shards
 
 
-def compressor(dtype: np.dtype, codec: str = DEFAULT_CODEC, clevel: int = DEFAULT_CLEVEL) -> BloscCodec:
-    """Blosc; bit-shuffle for multi-byte numbers and bit planes, byte shuffle for uint8 images."""
-    shuffle = BloscShuffle.shuffle if np.dtype(dtype).itemsize == 1 else BloscShuffle.bitshuffle
-    return BloscCodec(cname=codec, clevel=clevel, shuffle=shuffle)
+def compressor(codec: str = DEFAULT_CODEC, clevel: int = DEFAULT_CLEVEL) -> BloscCodec:
+    """Blosc with byte shuffle. Measured on demo frames against bit-shuffle: xyz maps and bit
+    planes compress 2-3x faster and xyz maps 10-20 % smaller with either codec; lz4 depth too."""
+    return BloscCodec(cname=codec, clevel=clevel, shuffle=BloscShuffle.shuffle)
+
+
+# Write every chunk, even one equal to the fill value: zarr's test for such chunks cost more
+# than compressing them (30-45 % of the shard writing time on demo frames).
+WRITE_CONFIG = {"write_empty_chunks": True}
 
 
 def use_codec_threads(n: int) -> None:

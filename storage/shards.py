@@ -64,7 +64,7 @@ class ShardWriter:
                 shape = spec.frame_shape(height, width)
                 self.images[name] = self.group.create_array(
                     name, shape=(n_frames, *shape), chunks=(1, *shape), dtype=spec.dtype,
-                    compressors=schema.compressor(np.dtype(spec.dtype), codec, clevel), fill_value=0,
+                    compressors=schema.compressor(codec, clevel), fill_value=0, config=schema.WRITE_CONFIG,
                     attributes={"unit": spec.unit})
                 self.hashers[name] = Checksum()
         self.small: dict[str, list] = {name: [] for name, spec in schema.FRAME_ARRAYS.items() if not spec.per_frame_chunk}
@@ -80,7 +80,7 @@ class ShardWriter:
         start = time.perf_counter()
         values = {
             "rgb": frame.rgb, "depth": schema.depth_to_stored(frame.depth, f"shard {self.shard_id} frame {self.count}"),
-            "instance": frame.instance, "xyz": frame.xyz.astype(np.float32),
+            "instance": frame.instance, "xyz": frame.xyz,
             "amodal_bits": frame.amodal_bits, "visib_bits": frame.visib_bits,
         }
         for name, array in self.images.items():
@@ -112,7 +112,7 @@ class ShardWriter:
         for name, spec, values in tables:
             data = np.asarray(values, dtype=spec.dtype).reshape(len(values), *spec.shape)
             array = self.group.create_array(name, shape=data.shape, chunks=data.shape if data.size else None,
-                                            dtype=spec.dtype, compressors=schema.compressor(data.dtype, self.codec, self.clevel),
+                                            dtype=spec.dtype, compressors=schema.compressor(self.codec, self.clevel),
                                             fill_value=0, attributes={"unit": spec.unit})
             if data.size:
                 array[...] = data
