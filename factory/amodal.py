@@ -41,8 +41,7 @@ def object_depth(vertices, faces, T_m2c, K, width, height):
         x, y, z = cam[i, 0], cam[i, 1], cam[i, 2]
         izs[i] = 1.0 / z if z >= Z_CLIP else 0.0
         all_front = all_front and z >= Z_CLIP
-        us[i] = (K[0, 0] * x + K[0, 1] * y) * izs[i] + K[0, 2]
-        vs[i] = K[1, 1] * y * izs[i] + K[1, 2]
+        us[i], vs[i] = _project(K, x, y, izs[i])
         u_min, u_max = min(u_min, us[i]), max(u_max, us[i])
         v_min, v_max = min(v_min, vs[i]), max(v_max, vs[i])
     x_lo, y_lo, x_hi, y_hi = -width, -height, 2 * width - 1, 2 * height - 1
@@ -84,11 +83,18 @@ def _clip(p0, p1, p2, out):
 
 
 @numba.njit(cache=True, inline="always")
+def _project(K, x, y, inverse_z):
+    """Pixel coordinates of the camera-frame point (x, y, 1 / inverse_z)."""
+    return (K[0, 0] * x + K[0, 1] * y) * inverse_z + K[0, 2], K[1, 1] * y * inverse_z + K[1, 2]
+
+
+@numba.njit(cache=True, inline="always")
 def _raster_camera(a, b, c, K, x_lo, y_lo, zbuf):
     ia, ib, ic = 1.0 / a[2], 1.0 / b[2], 1.0 / c[2]
-    _raster((K[0, 0] * a[0] + K[0, 1] * a[1]) * ia + K[0, 2], K[1, 1] * a[1] * ia + K[1, 2], ia,
-            (K[0, 0] * b[0] + K[0, 1] * b[1]) * ib + K[0, 2], K[1, 1] * b[1] * ib + K[1, 2], ib,
-            (K[0, 0] * c[0] + K[0, 1] * c[1]) * ic + K[0, 2], K[1, 1] * c[1] * ic + K[1, 2], ic, x_lo, y_lo, zbuf)
+    ua, va = _project(K, a[0], a[1], ia)
+    ub, vb = _project(K, b[0], b[1], ib)
+    uc, vc = _project(K, c[0], c[1], ic)
+    _raster(ua, va, ia, ub, vb, ib, uc, vc, ic, x_lo, y_lo, zbuf)
 
 
 @numba.njit(cache=True, inline="always")

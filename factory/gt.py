@@ -16,8 +16,12 @@ def bbox_of(ys: np.ndarray, xs: np.ndarray) -> tuple[int, int, int, int]:
     """BOP bbox of pixel coordinates (may be negative for an uncropped silhouette)."""
     if len(xs) == 0:
         return EMPTY_BBOX
-    x0, x1, y0, y1 = int(xs.min()), int(xs.max()), int(ys.min()), int(ys.max())
-    return (x0, y0, x1 - x0, y1 - y0)
+    return bbox_from_corners(xs.min(), ys.min(), xs.max(), ys.max())
+
+
+def bbox_from_corners(x0: int, y0: int, x1: int, y1: int) -> tuple[int, int, int, int]:
+    """BOP bbox of inclusive pixel corners (x0, y0) .. (x1, y1); empty when x1 < x0."""
+    return EMPTY_BBOX if x1 < x0 else (int(x0), int(y0), int(x1 - x0), int(y1 - y0))
 
 
 def bbox_from_mask(mask: np.ndarray) -> tuple[int, int, int, int]:

@@ -18,7 +18,7 @@ import numpy as np
 from factory import amodal, shading
 from factory.config import require, require_range
 from factory.frame import MAX_INSTANCES, Frame, InstanceGT
-from factory.gt import EMPTY_BBOX, visib_fraction
+from factory.gt import bbox_from_corners, visib_fraction
 from factory.objects.model import ObjectModel
 from factory.raycast import RayScene
 
@@ -128,6 +128,8 @@ class SceneRenderer:
         self.cfg = cfg
         self.lights = lights
         self.ambient = ambient
+        self._light_positions = np.array([light.position for light in lights], np.float32).reshape(-1, 3)
+        self._light_colors = np.array([light.color for light in lights], np.float32).reshape(-1, 3)
         self.placed: list[_Placed] = []
         inputs = []
         for surface in surfaces:
@@ -184,17 +186,17 @@ class SceneRenderer:
         t2 = clock()
         status = self._shadow_status(hits.geom, points, normals, width)
         t_shadows = clock()
-        positions = np.array([light.position for light in self.lights], np.float32).reshape(-1, 3)
-        colors = np.array([light.color for light in self.lights], np.float32).reshape(-1, 3)
         color = shading.shade(hits.geom, points, normals, albedo, self.tables.specular, self.tables.shininess, eye32,
-                              positions, colors, status, np.float32(self.ambient))
+                              self._light_positions, self._light_colors, status, np.float32(self.ambient))
         rgb = self._sensor(color.reshape(height, width, 3), rng=rng)
         t3 = clock()
         depth_img = depth.reshape(height, width)
         instance_img = instance.reshape(height, width)
         amodal_bits = np.zeros((height, width), np.uint64)
         visib_bits = np.zeros((height, width), np.uint64)
-        gts = [self._instance_gt(placed, K, T_w2c, depth_img, instance_img, amodal_bits, visib_bits)
+        K64 = np.asarray(K, np.float64)
+        Kinv = np.linalg.inv(K64)
+        gts = [self._instance_gt(placed, K64, Kinv, T_w2c, depth_img, instance_img, amodal_bits, visib_bits)
                for placed in self.objects]
         t4 = clock()
         if timings is not None:
@@ -235,21 +237,15 @@ class SceneRenderer:
             img = cv2.GaussianBlur(img, (0, 0), float(rng.uniform(*self.cfg.blur_sigma)))
         return (np.clip(img, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
-    def _instance_gt(self, placed: _Placed, K, T_w2c, depth, instance, amodal_bits, visib_bits) -> InstanceGT:
+    def _instance_gt(self, placed: _Placed, K, Kinv, T_w2c, depth, instance, amodal_bits, visib_bits) -> InstanceGT:
         """Amodal silhouette on BOP's 3x canvas, visible mask by the depth test, and the counts."""
         s = placed.surface
         k = s.instance_id
         height, width = depth.shape
         T_m2c = T_w2c @ s.T_world_model
-        zbuf, x_lo, y_lo = amodal.object_depth(placed.vertices_model, placed.faces, T_m2c, np.asarray(K, np.float64),
-                                               width, height)
+        zbuf, x_lo, y_lo = amodal.object_depth(placed.vertices_model, placed.faces, T_m2c, K, width, height)
         px_all, px_valid, px_visib, box_all, box_visib = amodal.silhouette_gt(
-            np.linalg.inv(K), x_lo, y_lo, zbuf, depth, instance, k, self.cfg.visib_delta, amodal_bits, visib_bits)
-        return InstanceGT(k, s.obj_id, s.variant_id, s.is_target, T_m2c, _bop_bbox(box_all), _bop_bbox(box_visib),
-                          px_all, px_valid, px_visib, visib_fraction(px_visib, px_all))
+            Kinv, x_lo, y_lo, zbuf, depth, instance, k, self.cfg.visib_delta, amodal_bits, visib_bits)
+        return InstanceGT(k, s.obj_id, s.variant_id, s.is_target, T_m2c, bbox_from_corners(*box_all),
+                          bbox_from_corners(*box_visib), px_all, px_valid, px_visib, visib_fraction(px_visib, px_all))
 
-
-def _bop_bbox(corners: tuple[int, int, int, int]) -> tuple[int, int, int, int]:
-    """(x0, y0, x1, y1) inclusive corners -> BOP [x, y, w, h] with w = x1 - x0; empty when x1 < x0."""
-    x0, y0, x1, y1 = corners
-    return EMPTY_BBOX if x1 < x0 else (int(x0), int(y0), int(x1 - x0), int(y1 - y0))
