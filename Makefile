@@ -8,7 +8,7 @@ DEMO_DIR ?= demo_out
 # the data forge-train's CPU default is measured on.
 DEMO_RUN ?= run.n_shards=16 run.scenes_per_shard=8 camera.n_views=4
 
-.PHONY: venv demo test test-fast bench clean
+.PHONY: venv cycles demo test test-fast bench clean
 
 venv: $(STAMP)
 
@@ -16,7 +16,12 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test]'
+	$(MAKE) cycles
 	touch $(STAMP)
+
+# Blender as a module for render=cycles; --no-deps because bpy's metadata pins numpy<2 (it runs on 2.4).
+cycles:
+	$(BIN)/python -m pip install --quiet --no-deps bpy==5.0.1 zstandard==0.26.0
 
 demo: $(STAMP)
 	$(BIN)/forge-objects out=$(DEMO_DIR)/objects.png
