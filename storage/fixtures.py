@@ -16,6 +16,7 @@ import yaml
 from PIL import Image
 
 from factory.config import ConfigError
+from storage.location import write_atomic
 
 
 def _mm(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
@@ -39,11 +40,7 @@ def write_3mf_mm(path: str | Path, mesh: trimesh.Trimesh, name: str = "fixture")
 
 def write_json(path: str | Path, record: dict) -> None:
     """Pretty JSON, written to a temporary name and renamed into place."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(record, indent=2, default=_plain) + "\n")
-    tmp.replace(path)
+    write_atomic(path, (json.dumps(record, indent=2, default=_plain) + "\n").encode())
 
 
 def _plain(value):

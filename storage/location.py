@@ -8,11 +8,28 @@ from __future__ import annotations
 import json
 import os
 import uuid
+from pathlib import Path
 from typing import Any
 
 import fsspec
 import zarr
 from fsspec.implementations.local import LocalFileSystem
+
+
+def write_atomic(path: str | Path, data: bytes) -> None:
+    """Write a local file whole or not at all: a uniquely named temp file in the same folder,
+    fsynced, then renamed over ``path`` (readers and concurrent writers never see a partial file)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex}")
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 class Location:
@@ -66,13 +83,7 @@ class Location:
         """Write a whole object atomically (readers never see a partial file)."""
         path = self.path(relative)
         if self.is_local:
-            os.makedirs(os.path.dirname(path), exist_ok=True)
-            tmp = f"{path}.tmp-{uuid.uuid4().hex}"
-            with open(tmp, "wb") as fh:
-                fh.write(data)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
+            write_atomic(path, data)
         else:
             self.fs.pipe_file(path, data)
 

@@ -14,13 +14,13 @@ unless a ``scale`` is given. The zarr run store of a later issue replaces this f
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 
 from factory.deform import CanonicalModel
 from storage.images import write_png
+from storage.location import write_atomic
 from storage.meshes import ply_bytes, split_uv_seams, write_model_ply
 
 TEXTURE_FILE = "texture.png"
@@ -65,7 +65,7 @@ class ObjectVariantWriter:
         else:
             source, faces, uv = self._split
             normals = self._normals(vertices)
-            _atomic_write(textured, ply_bytes(vertices[source] * self.scale, faces, normals=normals[source], uv=uv,
+            write_atomic(textured, ply_bytes(vertices[source] * self.scale, faces, normals=normals[source], uv=uv,
                                               texture_file=TEXTURE_FILE))
         return [xyz_path, textured]
 
@@ -76,16 +76,8 @@ class ObjectVariantWriter:
         return self.write(variant_stem(variant_index), vertices)
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
-
 def write_stats_json(path: str | Path, record: dict) -> None:
     """The run's stats record as indented JSON (numpy scalars and arrays converted)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
 
     def plain(value):
         if isinstance(value, np.ndarray):
@@ -94,7 +86,7 @@ def write_stats_json(path: str | Path, record: dict) -> None:
             return value.item()
         raise TypeError(f"cannot write {type(value).__name__} to JSON")
 
-    _atomic_write(path, (json.dumps(record, indent=2, default=plain) + "\n").encode("utf-8"))
+    write_atomic(path, (json.dumps(record, indent=2, default=plain) + "\n").encode("utf-8"))
 
 
 def read_stats_json(path: str | Path) -> dict:
