@@ -42,7 +42,9 @@ class Frame:
     rgb : (H, W, 3) uint8.  depth : (H, W) float32 z-depth, metres, 0 = no surface.
     instance : (H, W) uint16, 0 = background, k = instance k.
     xyz : (H, W, 3) float32 canonical-model coordinates (metres) of the surface seen, 0 elsewhere.
-    normals : (H, W, 3) float32 camera-frame unit normals or None.
+    normal : (H, W, 3) float32 camera-frame unit face normal of the object triangle seen, turned
+        towards the camera (``n . K^-1 [u, v, 1] <= 0``), 0 off objects (background, scenery);
+        None only from a store written before normals were kept.
     amodal_bits, visib_bits : (H, W) uint64 bit planes (bit k-1: instance k's silhouette, visible part).
     K : (3, 3) float64.  T_w2c : (4, 4) float64 world -> camera (OpenCV axes).
     """
@@ -56,7 +58,7 @@ class Frame:
     K: np.ndarray
     T_w2c: np.ndarray
     instances: list[InstanceGT] = field(default_factory=list)
-    normals: np.ndarray | None = None
+    normal: np.ndarray | None = None
 
     @property
     def shape(self) -> tuple[int, int]:

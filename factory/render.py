@@ -35,11 +35,8 @@ class RenderConfig:
     light_radius: float = 1.2  # lights are drawn within this distance of the box centre (xy)
     light_tint: float = 0.25  # max deviation of each light's colour from white
     ambient: List[float] = field(default_factory=lambda: [0.15, 0.4])
-    specular: List[float] = field(default_factory=lambda: [0.0, 0.5])
-    shininess: List[float] = field(default_factory=lambda: [8.0, 64.0])
     shadows: bool = True
     shadow_step: int = 3  # shadow rays on every 3rd row and column first, the rest where they disagree; 1: every pixel
-    normals: bool = False  # also output camera-frame normal maps
     visib_delta: float = 0.005  # metres, BOP'20 PBR value
     noise_std: List[float] = field(default_factory=lambda: [0.0, 0.02])  # sensor noise, fraction of 255
     blur_prob: float = 0.2
@@ -47,7 +44,7 @@ class RenderConfig:
 
     def __post_init__(self):
         require_range(self.n_lights, "n_lights", low=1, high=8)
-        for key in ("light_intensity", "light_height", "ambient", "specular", "shininess", "noise_std", "blur_sigma"):
+        for key in ("light_intensity", "light_height", "ambient", "noise_std", "blur_sigma"):
             require_range(getattr(self, key), key, low=0.0)
         require(1 <= self.shadow_step <= 8, "shadow_step", f"must be in 1..8, got {self.shadow_step}")
         require(self.visib_delta >= 0, "visib_delta", f"must be >= 0, got {self.visib_delta}")
@@ -171,18 +168,14 @@ class SceneRenderer:
 
     def render(self, K: np.ndarray, T_w2c: np.ndarray, width: int, height: int, *, rng: np.random.Generator,
                timings: Optional[dict] = None) -> Frame:
-        """One view: rgb, depth, instance ids, canonical xyz, masks and the BOP GT of every object."""
+        """One view: rgb, depth, instance ids, canonical xyz, object normals, masks and the BOP GT of every object."""
         clock = time.perf_counter
         t0 = clock()
         hits, eye, dirs = self._cast(T_w2c, self._frame_rays(K, width, height))
         t1 = clock()
         eye32 = eye.astype(np.float32)
-        depth, instance, xyz, points, normals, albedo = shading.surface_attributes(
-            self.tables, hits.geom, hits.prim, hits.u, hits.v, hits.t, dirs, eye32)
-        normal_cam = None
-        if self.cfg.normals:
-            normal_cam = rotate(T_w2c[:3, :3].astype(np.float32), normals)
-            normal_cam[hits.geom < 0] = 0.0
+        depth, instance, xyz, points, normals, albedo, normal_cam = shading.surface_attributes(
+            self.tables, hits.geom, hits.prim, hits.u, hits.v, hits.t, dirs, eye32, T_w2c[:3, :3].astype(np.float32))
         t2 = clock()
         status = self._shadow_status(hits.geom, points, normals, width)
         t_shadows = clock()
@@ -205,8 +198,7 @@ class SceneRenderer:
                 timings[key] = timings.get(key, 0.0) + value
         return Frame(rgb=rgb, depth=depth_img, instance=instance_img, xyz=xyz.reshape(height, width, 3),
                      amodal_bits=amodal_bits, visib_bits=visib_bits, K=np.array(K, np.float64),
-                     T_w2c=np.array(T_w2c, np.float64), instances=gts,
-                     normals=None if normal_cam is None else normal_cam.reshape(height, width, 3))
+                     T_w2c=np.array(T_w2c, np.float64), instances=gts, normal=normal_cam.reshape(height, width, 3))
 
     def _shadow_status(self, geom: np.ndarray, points: np.ndarray, normals: np.ndarray, width: int) -> np.ndarray:
         """(L, N) int8 shadow status per light (``shading.LIT`` ...), by shadow rays.

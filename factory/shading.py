@@ -120,13 +120,18 @@ def build_tables(surfaces: Sequence[SurfaceInput]) -> SurfaceTables:
         shininess=np.array([s.shininess for s in surfaces], np.float32))
 
 
-def surface_attributes(tables: SurfaceTables, geom, prim, u, v, t, directions, eye):
-    """Per-pixel depth, instance, canonical xyz, world point, viewer-facing normal and albedo.
+def surface_attributes(tables: SurfaceTables, geom, prim, u, v, t, directions, eye, R_w2c):
+    """Per-pixel depth, instance, canonical xyz, world point, shading normal, albedo and object normal.
 
-    Rays have z = 1 in the camera frame, so the ray parameter ``t`` is the z-depth.
-    Returns (depth (N,) f32, instance (N,) u16, xyz (N, 3), points (N, 3), normals (N, 3), albedo (N, 3)).
+    Rays have z = 1 in the camera frame, so the ray parameter ``t`` is the z-depth. The shading
+    normal (world) is the interpolated vertex normal on smooth surfaces, the face normal on flat
+    ones; the object normal is the face normal of the triangle seen, in the camera frame
+    (``R_w2c`` (3, 3) float32), on instance pixels only (0 elsewhere). Both are unit and face
+    the camera (``n . ray <= 0``: back faces are flipped).
+    Returns (depth (N,) f32, instance (N,) u16, xyz (N, 3), points (N, 3), normals (N, 3),
+    albedo (N, 3), normal_cam (N, 3)), all float32 but instance.
     """
-    return _surface_attributes(geom, prim, u, v, t, directions, eye, tables.faces, tables.face_start,
+    return _surface_attributes(geom, prim, u, v, t, directions, eye, R_w2c, tables.faces, tables.face_start,
                                tables.vertex_normals, tables.face_normals, tables.xyz, tables.vertex_colors,
                                tables.corner_uv, tables.texels, tables.tex_start, tables.tex_h, tables.tex_w,
                                tables.albedo_mode, tables.base_color, tables.smooth, tables.has_xyz,
@@ -134,7 +139,7 @@ def surface_attributes(tables: SurfaceTables, geom, prim, u, v, t, directions, e
 
 
 @numba.njit(cache=True, fastmath=True)
-def _surface_attributes(geom, prim, u, v, t, directions, eye, faces, face_start, vertex_normals, face_normals, xyz,
+def _surface_attributes(geom, prim, u, v, t, directions, eye, R_w2c, faces, face_start, vertex_normals, face_normals, xyz,
                         vertex_colors, corner_uv, texels, tex_start, tex_h, tex_w, albedo_mode, base_color, smooth,
                         has_xyz, instance_id):
     n = geom.shape[0]
@@ -144,6 +149,7 @@ def _surface_attributes(geom, prim, u, v, t, directions, eye, faces, face_start,
     points = np.zeros((n, 3), np.float32)
     normals = np.zeros((n, 3), np.float32)
     albedo = np.zeros((n, 3), np.float32)
+    normal_cam = np.zeros((n, 3), np.float32)
     for i in range(n):
         g = geom[i]
         if g < 0:
@@ -167,6 +173,7 @@ def _surface_attributes(geom, prim, u, v, t, directions, eye, faces, face_start,
         normals[i, 0], normals[i, 1], normals[i, 2] = nx / length, ny / length, nz / length
         if instance_id[g] > 0:
             instance[i] = instance_id[g]
+            _camera_face_normal(face_normals, f, R_w2c, directions, i, normal_cam)
             if has_xyz[g]:
                 for k in range(3):
                     xyz_out[i, k] = w0 * xyz[a, k] + w1 * xyz[b, k] + w2 * xyz[c, k]
@@ -181,7 +188,20 @@ def _surface_attributes(geom, prim, u, v, t, directions, eye, faces, face_start,
         else:
             for k in range(3):
                 albedo[i, k] = base_color[g, k]
-    return depth, instance, xyz_out, points, normals, albedo
+    return depth, instance, xyz_out, points, normals, albedo, normal_cam
+
+
+@numba.njit(cache=True, fastmath=True, inline="always")
+def _camera_face_normal(face_normals, f, R_w2c, directions, i, out):
+    """Face f's unit normal in the camera frame into ``out[i]``, flipped to face ray i."""
+    fx, fy, fz = face_normals[f, 0], face_normals[f, 1], face_normals[f, 2]
+    if fx * directions[i, 0] + fy * directions[i, 1] + fz * directions[i, 2] > np.float32(0.0):
+        fx, fy, fz = -fx, -fy, -fz
+    for k in range(3):
+        out[i, k] = R_w2c[k, 0] * fx + R_w2c[k, 1] * fy + R_w2c[k, 2] * fz
+    length = np.sqrt(out[i, 0] * out[i, 0] + out[i, 1] * out[i, 1] + out[i, 2] * out[i, 2]) + np.float32(1e-12)
+    for k in range(3):
+        out[i, k] /= length
 
 
 @numba.njit(cache=True, fastmath=True, inline="always")

@@ -28,8 +28,22 @@ class RunLocked(RuntimeError):
     """Another live driver holds the run directory."""
 
 
+RETIRED_KEYS = ("render.specular", "render.shininess", "render.normals")  # removed config keys that never changed a frame
+
+
 def config_hash(config: dict) -> str:
     return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def without_retired(config: dict) -> dict:
+    """``config`` less the ``RETIRED_KEYS`` (dotted paths): how a stored run.json is compared on
+    resume, so a run made while those keys existed (with any value) resumes under the same hash."""
+    out = dict(config)
+    for path in RETIRED_KEYS:
+        section, key = path.split(".")
+        if isinstance(out.get(section), dict) and key in out[section]:
+            out[section] = {k: v for k, v in out[section].items() if k != key}
+    return out
 
 
 def config_diff(old: Any, new: Any, prefix: str = "") -> list[str]:
@@ -93,8 +107,9 @@ class RunStore:
         digest = config_hash(config)
         if self.exists():
             manifest = self.manifest()
-            if manifest["config_hash"] != digest:
-                diff = config_diff(manifest["config"], config)
+            stored = without_retired(manifest["config"])
+            if config_hash(stored) != digest:
+                diff = config_diff(stored, config)
                 raise RunConfigMismatch(
                     f"{self.url} was created with a different config; refusing to mix them. Differences "
                     f"(run.json -> this command):\n  " + "\n  ".join(diff or ["(hash differs)"])
@@ -105,6 +120,17 @@ class RunStore:
                     "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
         self.location.makedirs()
         self.location.write_json(schema.RUN_JSON, manifest)
+        return manifest
+
+    def grow_plan(self, n_shards: int) -> dict:
+        """Raise the run's shard count to ``n_shards`` (shards are only ever added); the manifest."""
+        manifest = self.manifest()
+        planned = int(manifest["plan"]["n_shards"])
+        if n_shards < planned:
+            raise ValueError(f"run.n_shards={n_shards} is smaller than the run's {planned}; shards are only ever added")
+        if n_shards > planned:
+            manifest["plan"]["n_shards"] = n_shards
+            self.location.write_json(schema.RUN_JSON, manifest)
         return manifest
 
     # -- driver lock ------------------------------------------------------------------------

@@ -4,7 +4,7 @@ import pytest
 import trimesh
 from scipy.ndimage import binary_dilation, binary_erosion
 
-from tests.factory.render_helpers import CAMERA, H, K, W, mesh_model, object_surface, pixel_grid, pose, render
+from tests.factory.render_helpers import CAMERA, H, K, W, mesh_model, object_surface, pixel_grid, pose, render, renderer
 
 
 def sphere_truth(center, radius):
@@ -31,6 +31,26 @@ def test_sphere_depth_and_area_match_closed_form():
     assert iou > 0.98
     assert abs(int(mask.sum()) - int(truth_mask.sum())) < 0.02 * truth_mask.sum()
     assert frame.instances[0].px_count_all == int(mask.sum())
+
+
+def test_normal_is_the_camera_facing_unit_face_normal_on_objects_only():
+    center, radius = np.array([0.02, -0.01, 0.5]), 0.06
+    sphere = mesh_model(trimesh.creation.icosphere(subdivisions=4, radius=radius))
+    floor = mesh_model(trimesh.creation.box((2.0, 2.0, 0.001)), obj_id=0, name="floor")
+    T_camera = pose([0.01, 0.02, 0.0], rotvec=[0.1, -0.2, 0.3])  # normals are in the camera frame, not the world's
+    frame = renderer([object_surface(sphere, pose(center)),
+                      object_surface(floor, pose([0.0, 0.0, 0.9]), instance_id=0, xyz=None)]).render(
+        K, T_camera, W, H, rng=np.random.default_rng(0))
+    on = frame.instance == 1
+    assert on.sum() > 500 and (frame.depth[~on] > 0).any()  # the floor is seen and gets no normal
+    assert (frame.normal[~on] == 0).all() and frame.normal.dtype == np.float32
+    assert np.allclose(np.linalg.norm(frame.normal[on], axis=-1), 1.0, atol=1e-5)
+    rays = pixel_grid()[on]
+    assert ((frame.normal[on] * rays).sum(-1) < 0).all()  # towards the camera
+    points_cam = rays * frame.depth[on][:, None]
+    center_cam = T_camera[:3, :3] @ center + T_camera[:3, 3]
+    radial = (points_cam - center_cam) / np.linalg.norm(points_cam - center_cam, axis=-1, keepdims=True)
+    assert np.degrees(np.arccos(np.clip((radial * frame.normal[on]).sum(-1), -1, 1))).max() < 8  # facets of an icosphere
 
 
 def test_box_depth_matches_slab_intersection():
@@ -146,7 +166,6 @@ def test_deterministic_per_rng(household):
 
 def test_agrees_with_pybullet_tinyrenderer(household):
     from factory.bullet_render import render_tiny
-    from tests.factory.render_helpers import renderer
     width, height = 640, 480  # full size: at thumbnail size the one-pixel rim dominates the IoU
     Kf = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
     surfaces = [object_surface(household[i], pose(t, rotvec=r), instance_id=i + 1)

@@ -37,8 +37,9 @@ def test_surface_attributes_match_model_lookups(household):
     u, v = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
     dirs = (np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3) @ np.linalg.inv(K).T).astype(np.float32)
     hits = scene.first_hits(np.zeros_like(dirs), dirs)
-    depth, instance, xyz, points, normals, albedo = shading.surface_attributes(
-        tables, hits.geom, hits.prim, hits.u, hits.v, hits.t, dirs, np.zeros(3, np.float32))
+    R_w2c = pose([0.0, 0.0, 0.0], rotvec=[0.3, -0.2, 0.1])[:3, :3]  # any camera rotation: normals turn with it
+    depth, instance, xyz, points, normals, albedo, normal_cam = shading.surface_attributes(
+        tables, hits.geom, hits.prim, hits.u, hits.v, hits.t, dirs, np.zeros(3, np.float32), R_w2c.astype(np.float32))
     for g, model in enumerate((textured, coloured)):
         sel = hits.geom == g
         assert sel.sum() > 200
@@ -47,10 +48,13 @@ def test_surface_attributes_match_model_lookups(household):
         expected_xyz = np.einsum("nk,nkc->nc", bary, model.vertices[model.faces[hits.prim[sel]]])
         assert np.abs(xyz[sel] - expected_xyz).max() < 1e-6
         assert (instance[sel] == g + 1).all()
+        face_normal = model.trimesh.face_normals[hits.prim[sel]] @ T[g][:3, :3].T
+        toward = np.where((face_normal * dirs[sel]).sum(1, keepdims=True) > 0, -face_normal, face_normal)
+        assert np.abs(normal_cam[sel] - toward @ R_w2c.T).max() < 1e-5
     assert np.allclose(np.linalg.norm(normals[hits.hit], axis=1), 1.0, atol=1e-5)
     assert ((normals[hits.hit] * dirs[hits.hit]).sum(1) <= 0).all()  # facing the viewer
     assert np.allclose(points[hits.hit] / depth[hits.hit, None], dirs[hits.hit], atol=1e-5)
-    assert (depth[~hits.hit] == 0).all() and (instance[~hits.hit] == 0).all()
+    assert (depth[~hits.hit] == 0).all() and (instance[~hits.hit] == 0).all() and (normal_cam[~hits.hit] == 0).all()
 
 
 def test_adaptive_shadows_agree_with_a_ray_per_pixel(household):

@@ -19,6 +19,17 @@ def test_config_drift_is_refused_with_the_keys_named(tmp_path):
     assert "camera.width: 640 -> 320" in message and "scene.n_distractors: (absent) -> 3" in message
 
 
+def test_run_made_with_retired_keys_resumes(tmp_path):
+    store = RunStore(str(tmp_path / "run"))
+    config = {"render": {"shadows": True}, "scene": {"n_targets": 7}}
+    old = {"render": {"shadows": True, "specular": [0.0, 0.5], "shininess": [8.0, 64.0], "normals": False},
+           "scene": {"n_targets": 7}}
+    store.create_or_check(old, seed=1, plan={"n_shards": 2}, package_version="0")
+    assert store.create_or_check(config, seed=1, plan={"n_shards": 2}, package_version="0")["seed"] == 1
+    with pytest.raises(RunConfigMismatch, match="render.shadows: true -> false"):
+        store.create_or_check({**config, "render": {"shadows": False}}, seed=1, plan={"n_shards": 2}, package_version="0")
+
+
 def test_config_diff_nested():
     assert config_diff({"a": {"b": 1}}, {"a": {"b": 1}}) == []
     assert config_diff({"a": [1, 2]}, {"a": [1, 3]}) == ["a: [1, 2] -> [1, 3]"]
