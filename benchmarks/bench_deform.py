@@ -17,8 +17,9 @@ import yaml
 from scipy.spatial.transform import Rotation
 
 from factory.config import from_dict
-from factory.deform import (CELLS_PER_BONE, DeformConfig, bend_vertices, canonical_model, chain_frame, deform, dent_offsets,
-                            draw_chain, make_variant, noise_offsets, variant_stats)
+from factory.canonical import canonical_model
+from factory.deform import (CELLS_PER_BONE, DeformConfig, bend_vertices, chain_frame, deform, dent_offsets, draw_chain,
+                            make_variant, noise_offsets, variant_stats)
 from factory.objects.household import household_objects
 from factory.rng import derive_rng
 

@@ -12,7 +12,8 @@ import numpy as np
 
 from factory.bullet_render import render_tiny
 from factory.cameras import CameraConfig
-from factory.deform import DeformConfig, canonical_model, make_variant
+from factory.canonical import canonical_model
+from factory.deform import DeformConfig, make_variant
 from factory.objects.distractors import distractor_objects
 from factory.objects.household import household_objects
 from factory.physics import ShapeCache

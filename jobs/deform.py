@@ -21,7 +21,8 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
 from factory.config import require
-from factory.deform import DeformConfig, canonical_model, make_variant, xyz_colored
+from factory.canonical import canonical_model, xyz_colored
+from factory.deform import DeformConfig, make_variant
 from factory.objects.sets import ObjectsConfig, load_targets
 from factory.preview import contact_sheet, orthographic_view
 from jobs.common import CONF_DIR, JobFailed, entry_point, log, stage_config

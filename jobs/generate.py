@@ -28,7 +28,8 @@ from factory.cameras import CameraConfig
 from factory.config import require, require_choice
 import numpy as np
 
-from factory.deform import CanonicalModel, DeformConfig, TopologyReport, canonical_model, make_variant
+from factory.canonical import CanonicalModel, TopologyReport, canonical_model
+from factory.deform import DeformConfig, make_variant
 from factory.objects.sets import ObjectsConfig, load_distractors, load_targets
 from factory.physics import ShapeCache
 from factory.render import RenderConfig

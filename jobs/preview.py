@@ -13,7 +13,8 @@ from omegaconf import DictConfig
 from tqdm import tqdm
 
 from factory.cameras import CameraConfig
-from factory.deform import DeformConfig, canonical_model, make_variant
+from factory.canonical import canonical_model
+from factory.deform import DeformConfig, make_variant
 from factory.objects.sets import ObjectsConfig, load_distractors, load_targets
 from factory.preview import colorize_depth, colorize_instances, colorize_xyz, contact_sheet, visible_overlay
 from factory.render import RenderConfig

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from factory.deform import CanonicalModel
+from factory.canonical import CanonicalModel
 from storage.images import write_png
 from storage.location import write_atomic
 from storage.meshes import ply_bytes, split_uv_seams, write_model_ply
