@@ -44,11 +44,12 @@ def folder_bytes(path: Path) -> int:
 
 
 def bop_bytes_per_frame(run_dir: str, tmp: Path) -> float:
-    from jobs.export_bop import ExportCluster, export
+    from jobs.export_bop import export
+    from jobs.fanout import ClusterConfig
     from storage.bop import BopExportConfig
 
     out = tmp / "bop"
-    export(run_dir, str(out), BopExportConfig(), ExportCluster(mode="serial"))
+    export(run_dir, str(out), BopExportConfig(), ClusterConfig(mode="serial"))
     frames = sum(1 for _ in (out / "train_pbr").glob("*/rgb/*"))
     return folder_bytes(out / "train_pbr") / max(frames, 1)
 
@@ -118,6 +119,6 @@ def main() -> None:
               f"{memory['seconds']:.0f} s")
         shown = ", ".join(f"{count}: {mb:.0f}" for count, mb in samples[:: max(1, len(samples) // 8)])
         print(f"  peak RSS (MB) after N frames: {shown}; last {samples[-1][1]:.0f} MB (target flat, < 2048)")
-        from jobs.generate import task_overhead_seconds
+        from jobs.fanout import task_overhead_seconds
         overhead = task_overhead_seconds(200)
         print(f"\ndriver overhead: {overhead * 1000:.1f} ms per task (no-op tasks through the same bounded ray.wait loop)")

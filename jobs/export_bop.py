@@ -12,15 +12,13 @@ only when a scene could not be exported; 2 for a bad config.
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
 
 import hydra
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig
-from tqdm import tqdm
 
-from factory.config import require, require_choice
 from jobs.common import CONF_DIR, JobFailed, entry_point, stage_config
+from jobs.fanout import Cluster, ClusterConfig
 from storage.bop import (BopExportConfig, ExportLock, clear_partials, export_shard_from, plan_export,
                          prepare_dataset, utc_date)
 from storage.runstore import RunStore
@@ -29,75 +27,17 @@ from storage.schema import use_codec_threads
 
 
 @dataclass
-class ExportCluster:
-    """Where scene tasks run: ``local`` starts Ray here, ``ray`` joins a cluster at ``address``,
-    ``serial`` runs them in this process (no Ray; debugging and small runs)."""
-
-    mode: str = "local"
-    address: str = "auto"
-    num_cpus: Optional[int] = None  # local: cores to use (default: all)
-    max_in_flight: int = 0  # tasks submitted at once (0: twice the cluster's CPUs)
-    max_retries: int = 2  # retries of a task whose worker died
-
-    def __post_init__(self):
-        require_choice(self.mode, "mode", ["local", "ray", "serial"])
-        require(self.num_cpus is None or self.num_cpus >= 1, "num_cpus", f"must be >= 1, got {self.num_cpus}")
-        require(self.max_in_flight >= 0, "max_in_flight", f"must be >= 0, got {self.max_in_flight}")
-        require(self.max_retries >= 0, "max_retries", f"must be >= 0, got {self.max_retries}")
-
-
-@dataclass
 class ExportJob:
     run_dir: str = MISSING
     out_dir: str = MISSING
     bop: BopExportConfig = field(default_factory=BopExportConfig)
-    cluster: ExportCluster = field(default_factory=ExportCluster)
+    cluster: ClusterConfig = field(default_factory=ClusterConfig)
 
 
 ConfigStore.instance().store(name="export_schema", node=ExportJob)
 
 
-def _run_serial(fn, args_list, bar, on_result):
-    for args in args_list:
-        try:
-            result = fn(*args)
-        except Exception as exc:  # a scene that cannot be written: report it, go on with the others
-            result = {"shard_id": args[2], "error": f"{type(exc).__name__}: {exc}"}
-        on_result(result)
-        bar.update(1)
-
-
-def _run_ray(fn, args_list, bar, on_result, cluster: ExportCluster):
-    import ray
-
-    if cluster.mode == "ray":
-        ray.init(address=cluster.address, ignore_reinit_error=True, log_to_driver=False)
-    else:
-        ray.init(num_cpus=cluster.num_cpus, ignore_reinit_error=True, include_dashboard=False, log_to_driver=False,
-                 configure_logging=False)
-    try:
-        remote = ray.remote(max_retries=cluster.max_retries)(fn)
-        in_flight = cluster.max_in_flight or 2 * int(ray.cluster_resources().get("CPU", 1))
-        queue, pending = list(args_list), {}
-        while queue or pending:
-            while queue and len(pending) < in_flight:
-                args = queue.pop(0)
-                pending[remote.remote(*args)] = args[2]
-            done, _ = ray.wait(list(pending), num_returns=1)
-            for ref in done:
-                shard_id = pending.pop(ref)
-                try:
-                    result = ray.get(ref)
-                except Exception as exc:  # RayTaskError wraps the worker's exception
-                    cause = getattr(exc, "cause", None) or exc
-                    result = {"shard_id": shard_id, "error": f"{type(cause).__name__}: {cause}"}
-                on_result(result)
-                bar.update(1)
-    finally:
-        ray.shutdown()
-
-
-def export(run_dir: str, out_dir: str, config: BopExportConfig, cluster: ExportCluster) -> dict:
+def export(run_dir: str, out_dir: str, config: BopExportConfig, cluster: ClusterConfig) -> dict:
     """Export (or continue exporting) the committed shards of ``run_dir`` into ``out_dir``; the summary."""
     store = RunStore(run_dir)
     try:
@@ -122,27 +62,17 @@ def export(run_dir: str, out_dir: str, config: BopExportConfig, cluster: ExportC
         dataset_name = config.dataset_name or root.resolve().name
         date = utc_date(manifest.get("created", ""))
         args_list = [(store.url, str(root), shard_id, config, dataset_name, date) for shard_id in plan.todo]
-        results, counters = [], {"frames": 0}
-
-        def on_result(result):
-            results.append(result)
-            if "error" in result:
-                tqdm.write(f"scene of shard {result['shard_id']} failed: {result['error']}")
-            else:
-                counters["frames"] += result["n_images"]
-
-        with tqdm(total=len(args_list), desc="scenes", unit="scene", dynamic_ncols=True, mininterval=1.0) as bar:
-            if cluster.mode == "serial" or not args_list:
-                _run_serial(export_scene_task, args_list, bar, on_result)
-            else:
-                _run_ray(export_scene_task, args_list, bar, on_result, cluster)
+        if not args_list:
+            cluster = ClusterConfig(mode="serial")
+        with Cluster(cluster) as workers:
+            outcome = workers.map(export_scene_task, args_list, key=lambda a: a[2], desc="scenes", unit="scene")
         clear_partials(root, only_empty=True)
     finally:
         lock.__exit__(None, None, None)
     seconds = time.perf_counter() - start
-    return {"out_dir": str(root), "exported": [r["shard_id"] for r in results if "error" not in r],
-            "errors": {r["shard_id"]: r["error"] for r in results if "error" in r}, "already": plan.done,
-            "left": plan.left, "frames": counters["frames"], "seconds": seconds, "cleared_partials": cleared,
+    return {"out_dir": str(root), "exported": [r["key"] for r in outcome.results if "error" not in r],
+            "errors": outcome.failed, "already": plan.done,
+            "left": plan.left, "frames": outcome.frames, "seconds": seconds, "cleared_partials": cleared,
             "models": len(plan.models)}
 
 
@@ -150,7 +80,8 @@ def export_scene_task(run_url: str, root: str, shard_id: int, config: BopExportC
                       date: str) -> dict:
     """The unit of work (a Ray task, or called in-process): one committed shard -> one scene folder."""
     use_codec_threads(1)  # one task per core already
-    return export_shard_from(run_url, Path(root), shard_id, config, dataset_name=dataset_name, date=date)
+    result = export_shard_from(run_url, Path(root), shard_id, config, dataset_name=dataset_name, date=date)
+    return {**result, "n_frames": result["n_images"]}
 
 
 def summary_text(summary: dict) -> str:
@@ -168,7 +99,7 @@ def summary_text(summary: dict) -> str:
 @entry_point
 def main(cfg: DictConfig) -> None:
     config = stage_config(cfg, "bop", BopExportConfig)
-    cluster = stage_config(cfg, "cluster", ExportCluster)
+    cluster = stage_config(cfg, "cluster", ClusterConfig)
     summary = export(str(cfg.run_dir), str(cfg.out_dir), config, cluster)
     print(summary_text(summary))
     if summary["errors"]:

@@ -15,14 +15,13 @@ import os
 import time
 import traceback
 from dataclasses import dataclass, field
-from typing import List, Optional
+from typing import List
 
 import hydra
 from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig
-from tqdm import tqdm
 
 from factory.cameras import CameraConfig
 from factory.config import require, require_choice
@@ -36,10 +35,11 @@ from factory.render import RenderConfig
 from factory.rng import derive_rng
 from factory.scene import SceneConfig, TargetSource, make_scene
 from jobs.common import CONF_DIR, JobFailed, entry_point, stage_config
+from jobs.fanout import Cluster, ClusterConfig
 from storage.location import Location
 from storage.objects_store import (StoredObject, object_done, stored_object_ids, variant_chunk_done,
                                    write_canonical, write_variant_chunk)
-from storage.schema import CODECS, LOCK, object_commit, use_codec_threads
+from storage.schema import CODECS, object_commit, use_codec_threads
 from storage.runstore import RunConfigMismatch, RunLocked, RunStore
 from storage.shards import ShardWriter
 
@@ -60,23 +60,6 @@ class RunConfig:
         require(self.scenes_per_shard >= 1, "scenes_per_shard", f"must be at least 1, got {self.scenes_per_shard}")
         require(self.n_variants >= 0, "n_variants", f"must be >= 0, got {self.n_variants}")
         require(self.variant_chunk >= 1, "variant_chunk", f"must be at least 1, got {self.variant_chunk}")
-
-
-@dataclass
-class ClusterConfig:
-    """Where tasks run: ``local`` starts Ray here, ``ray`` joins a cluster at ``address``."""
-
-    mode: str = "local"
-    address: str = "auto"
-    num_cpus: Optional[int] = None  # local: cores to use (default: all)
-    max_in_flight: int = 0  # tasks submitted at once (0: twice the cluster's CPUs)
-    max_retries: int = 2  # retries of a task whose worker died (deterministic errors are not retried)
-
-    def __post_init__(self):
-        require_choice(self.mode, "mode", ["local", "ray"])
-        require(self.num_cpus is None or self.num_cpus >= 1, "num_cpus", f"must be >= 1, got {self.num_cpus}")
-        require(self.max_in_flight >= 0, "max_in_flight", f"must be >= 0, got {self.max_in_flight}")
-        require(self.max_retries >= 0, "max_retries", f"must be >= 0, got {self.max_retries}")
 
 
 @dataclass
@@ -242,7 +225,8 @@ def shard_task(settings: Settings, shard_id: int, lock: dict | None = None) -> d
                 writer.add(frame, scene_index=scene_index, view_index=view_index)
         timings["total"] = time.perf_counter() - start
         if lock is not None and not store.holds_lock(lock):
-            return {"shard_id": shard_id, "status": "abandoned", "n_frames": 0}
+            return {"shard_id": shard_id, "status": "abandoned",
+                    "error": "left uncommitted: its driver no longer holds the run (the next driver redoes it)"}
         record = writer.commit(seed=settings.seed, timings=timings, extra={"pid": os.getpid()})
         return {"shard_id": shard_id, "status": "committed", "n_frames": record["n_frames"],
                 "seconds": timings["total"], "write_seconds": record["timings"]["write"]}
@@ -254,73 +238,19 @@ def shard_task(settings: Settings, shard_id: int, lock: dict | None = None) -> d
 # ---------------------------------------------------------------------------------------------
 # Driver
 
-def _start_ray(cluster: ClusterConfig, location: Location):
-    import ray
-
-    if cluster.mode == "ray":
-        if not location.shared:
-            raise JobFailed(f"cluster=ray needs a run_dir every worker can reach (an s3://, gs:// or shared-filesystem "
-                            f"URL); {location.url} is local to this machine. Pass run_dir=s3://... or a path on a "
-                            f"shared filesystem as file:///shared/...")
-        ray.init(address=cluster.address, ignore_reinit_error=True, log_to_driver=False)
-    else:
-        ray.init(num_cpus=cluster.num_cpus, ignore_reinit_error=True, include_dashboard=False, log_to_driver=False,
-                 configure_logging=False)
-    return ray
-
-
-def run_tasks(ray, remote_fn, arg_lists: list[tuple], *, max_in_flight: int, desc: str, unit: str,
-              on_result, heartbeat) -> list:
-    """Submit ``remote_fn(*args)`` for each arg tuple with at most ``max_in_flight`` pending."""
-    results, pending, queue = [], [], list(arg_lists)
-    with tqdm(total=len(queue), desc=desc, unit=unit, dynamic_ncols=True, mininterval=1.0) as bar:
-        while queue or pending:
-            while queue and len(pending) < max_in_flight:
-                pending.append(remote_fn.remote(*queue.pop(0)))
-            done, pending = ray.wait(pending, num_returns=1, timeout=30.0)
-            heartbeat()
-            for ref in done:
-                result = ray.get(ref)
-                results.append(result)
-                on_result(result, bar)
-                bar.update(1)
-    return results
-
-
-def _noop(index: int) -> dict:
-    return {"index": index}
-
-
-def task_overhead_seconds(n_tasks: int, num_cpus: int = 2) -> float:
-    """Driver overhead per task of the bounded submit loop, measured with no-op tasks (make bench)."""
-    ray = _start_ray(ClusterConfig(num_cpus=num_cpus), Location("."))
-    try:
-        noop = ray.remote(_noop)
-        quiet = dict(on_result=lambda r, bar: None, heartbeat=lambda: None)
-        run_tasks(ray, noop, [(i,) for i in range(20)], max_in_flight=2 * num_cpus, desc="warm-up", unit="task", **quiet)
-        start = time.perf_counter()
-        run_tasks(ray, noop, [(i,) for i in range(n_tasks)], max_in_flight=2 * num_cpus, desc="no-op tasks",
-                  unit="task", **quiet)
-        return (time.perf_counter() - start) / n_tasks
-    finally:
-        ray.shutdown()
-
-
 def generate(settings: Settings, cluster: ClusterConfig) -> dict:
     """Run (or resume) a whole generation; returns the summary. Raises JobFailed if any shard failed."""
     store = RunStore(settings.run_dir)
+    if cluster.mode == "ray" and not store.location.shared:
+        raise JobFailed(f"cluster=ray needs a run_dir every worker can reach (an s3://, gs:// or shared-filesystem "
+                        f"URL); {store.location.url} is local to this machine. Pass run_dir=s3://... or a path on a "
+                        f"shared filesystem as file:///shared/...")
     try:
         manifest = store.create_or_check(settings.identity(), seed=settings.seed,
                                          plan={"n_shards": settings.run.n_shards},
                                          package_version=importlib.metadata.version("poseforge"))
     except RunConfigMismatch as exc:
         raise JobFailed(str(exc)) from None
-    if manifest["plan"]["n_shards"] != settings.run.n_shards:
-        if settings.run.n_shards < manifest["plan"]["n_shards"]:
-            raise JobFailed(f"run.n_shards={settings.run.n_shards} is smaller than the run's "
-                            f"{manifest['plan']['n_shards']}; shards are only ever added")
-        manifest["plan"]["n_shards"] = settings.run.n_shards
-        store.location.write_json("run.json", manifest)
     try:
         lock = store.acquire_lock()
     except RunLocked as exc:
@@ -332,54 +262,49 @@ def generate(settings: Settings, cluster: ClusterConfig) -> dict:
             store.heartbeat(lock)
             last_beat[0] = time.time()
 
-    ray = _start_ray(cluster, store.location)
     try:
-        cpus = int(ray.cluster_resources().get("CPU", 1))
-        in_flight = cluster.max_in_flight or 2 * cpus
-        loaded = load_targets(settings.objects)
-        if loaded.rejected:
-            raise JobFailed("object files rejected: " + "; ".join(f"{p}: {r}" for p, r in loaded.rejected))
-        prepare = ray.remote(max_retries=cluster.max_retries)(prepare_object_task)
-        variants = ray.remote(max_retries=cluster.max_retries)(variant_chunk_task)
-        shards = ray.remote(max_retries=cluster.max_retries)(shard_task)
-        settings_ref = ray.put(settings)
-        todo = [(settings_ref, m) for m in loaded.models if not object_done(store.location, m.obj_id)]
-        run_tasks(ray, prepare, todo, max_in_flight=in_flight, desc="objects", unit="obj",
-                  on_result=lambda r, bar: None, heartbeat=heartbeat)
-        n_chunks = -(-settings.run.n_variants // settings.run.variant_chunk)
-        todo = [(settings_ref, m.obj_id, c) for m in loaded.models for c in range(n_chunks)
-                if not variant_chunk_done(store.location, m.obj_id, c)]
-        run_tasks(ray, variants, todo, max_in_flight=in_flight, desc="variants", unit="chunk",
-                  on_result=lambda r, bar: None, heartbeat=heartbeat)
-        _report_failed_variants(store.location, [m.obj_id for m in loaded.models])
-        states = store.shard_states()
-        todo = [(settings_ref, s.shard_id, lock) for s in states if s.state != "committed"]
-        skipped = len(states) - len(todo)
-        counters = {"frames": 0, "failed": 0, "start": time.perf_counter()}
+        try:
+            store.grow_plan(settings.run.n_shards)
+        except ValueError as exc:
+            raise JobFailed(str(exc)) from None
+        with Cluster(cluster) as workers:
+            loaded = load_targets(settings.objects)
+            if loaded.rejected:
+                raise JobFailed("object files rejected: " + "; ".join(f"{p}: {r}" for p, r in loaded.rejected))
+            settings_ref = workers.put(settings)
+            todo = [(settings_ref, m) for m in loaded.models if not object_done(store.location, m.obj_id)]
+            _require_all(workers.map(prepare_object_task, todo, key=lambda a: a[1].obj_id, desc="objects", unit="object",
+                                     heartbeat=heartbeat), "object")
+            n_chunks = -(-settings.run.n_variants // settings.run.variant_chunk)
+            todo = [(settings_ref, m.obj_id, c) for m in loaded.models for c in range(n_chunks)
+                    if not variant_chunk_done(store.location, m.obj_id, c)]
+            _require_all(workers.map(variant_chunk_task, todo, key=lambda a: f"{a[1]}/{a[2]}", desc="variants",
+                                     unit="variant chunk", heartbeat=heartbeat), "variant chunk")
+            _report_failed_variants(store.location, [m.obj_id for m in loaded.models])
+            states = store.shard_states()
+            todo = [(settings_ref, s.shard_id, lock) for s in states if s.state != "committed"]
+            skipped = len(states) - len(todo)
 
-        def on_shard(result, bar):
-            if result["status"] == "failed":
-                counters["failed"] += 1
-                tqdm.write(f"shard {result['shard_id']} failed: {result['error']}")
-            elif result["status"] == "abandoned":
-                counters["failed"] += 1
-                tqdm.write(f"shard {result['shard_id']} left uncommitted: this driver no longer holds "
-                           f"{store.location.url_of(LOCK)}")
-            else:
-                counters["frames"] += result["n_frames"]
-            rate = counters["frames"] / max(time.perf_counter() - counters["start"], 1e-9)
-            bar.set_postfix(failed=counters["failed"], frames_per_s=f"{rate:.2f}")
+            def record_crash(result: dict) -> None:
+                if result["status"] == "failed" and "shard_id" not in result:  # the task never returned
+                    store.record_failure(result["key"], result["error"], result["detail"], 0.0)
 
-        results = run_tasks(ray, shards, todo, max_in_flight=in_flight, desc="shards", unit="shard",
-                            on_result=on_shard, heartbeat=heartbeat)
+            outcome = workers.map(shard_task, todo, key=lambda a: a[1], desc="shards", unit="shard",
+                                  on_result=record_crash, heartbeat=heartbeat)
     finally:
-        ray.shutdown()
         store.release_lock(lock)
     write_contact_sheet(store)
     status = store.status()
-    summary = {**status, "skipped_committed": skipped, "ran": len(results),
-               "frames_this_run": counters["frames"], "seconds": time.perf_counter() - counters["start"]}
+    summary = {**status, "skipped_committed": skipped, "ran": len(outcome.results),
+               "frames_this_run": outcome.frames, "seconds": outcome.seconds}
     return summary
+
+
+def _require_all(outcome, unit: str) -> None:
+    """Shards need every object and variant chunk: stop with the failed ones named."""
+    if outcome.failed:
+        lines = "\n".join(f"  {unit} {key}: {error}" for key, error in outcome.failed.items())
+        raise JobFailed(f"{len(outcome.failed)} {unit}(s) failed; no shard was started (re-run to retry):\n{lines}")
 
 
 def write_contact_sheet(store: RunStore, max_shards: int = 8) -> None:

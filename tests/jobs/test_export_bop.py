@@ -7,11 +7,12 @@ import sys
 import pytest
 
 from jobs.common import JobFailed
-from jobs.export_bop import ExportCluster, export
+from jobs.export_bop import export
+from jobs.fanout import ClusterConfig
 from storage import bop
 from tests.storage.bop_run import add_shard, build_run
 
-SERIAL = ExportCluster(mode="serial")
+SERIAL = ClusterConfig(mode="serial")
 
 
 def run_job(*args, cwd):
