@@ -200,16 +200,40 @@ def _detect_opencv(gray: np.ndarray, cfg: DetectConfig) -> list:
             for c, i in zip(corners, ids.reshape(-1))]
 
 
+def to_gray(image: np.ndarray) -> np.ndarray:
+    """(H, W) uint8 of a grey, RGB or RGBA image, uint8 or uint16 (scaled by 1/257)."""
+    image = np.asarray(image)
+    if image.dtype == np.uint16:
+        image = (image // 257).astype(np.uint8)
+    if image.dtype != np.uint8:
+        raise ValueError(f"tag detection takes uint8 or uint16 images, got {image.dtype}")
+    if image.ndim == 3:
+        image = image[..., 0] if image.shape[2] == 1 else cv2.cvtColor(np.ascontiguousarray(image[..., :3]), cv2.COLOR_RGB2GRAY)
+    return image
+
+
+def draw_detections(image: np.ndarray, detections) -> np.ndarray:
+    """(H, W, 3) uint8 RGB copy of ``image`` with each tag's outline, its first (top-left) corner
+    and its id drawn; line widths scale with the image."""
+    image = np.asarray(image)
+    colour = image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] >= 3
+    out = np.ascontiguousarray(image[..., :3]).copy() if colour else cv2.cvtColor(to_gray(image), cv2.COLOR_GRAY2RGB)
+    width = max(1, round(max(out.shape[:2]) / 600))
+    for d in detections:
+        pts = np.round(d.corners).astype(np.int32)
+        cv2.polylines(out, [pts.reshape(-1, 1, 2)], True, (0, 255, 0), width, cv2.LINE_AA)
+        cv2.circle(out, tuple(int(v) for v in pts[0]), 3 * width, (255, 0, 0), -1, cv2.LINE_AA)
+        cv2.putText(out, str(d.tag_id), tuple(int(v) for v in d.corners.mean(axis=0)), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.6 * width, (255, 0, 255), width + 1, cv2.LINE_AA)
+    return out
+
+
 def detect_tags(gray: np.ndarray, family: str = "tag36h11", cfg: DetectConfig | None = None) -> list:
-    """Tags in a (H, W) uint8 grey image (an (H, W, 3) RGB image is converted), as ``TagDetection``
+    """Tags in an image (grey, RGB or RGBA; uint8 or uint16: ``to_gray``), as ``TagDetection``
     sorted by id. ``cfg`` picks the backend (default: the AprilTag library) and its settings;
     ``family`` is used when ``cfg`` is not given."""
     cfg = cfg or DetectConfig(family=family)
-    image = np.asarray(gray)
-    if image.ndim == 3:
-        image = cv2.cvtColor(np.ascontiguousarray(image[..., :3]), cv2.COLOR_RGB2GRAY)
-    if image.dtype != np.uint8:
-        raise ValueError(f"detect_tags takes a uint8 image, got {image.dtype}")
+    image = to_gray(gray)
     found = (_detect_apriltag if cfg.detector == "apriltag" else _detect_opencv)(image, cfg)
     kept = [d for d in found if d.hamming <= cfg.max_hamming and d.decision_margin >= cfg.min_margin]
     return sorted(kept, key=lambda d: d.tag_id)
