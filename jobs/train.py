@@ -29,11 +29,14 @@ from factory.config import ConfigError, require_choice
 from factory.rng import derive_rng
 from factory.train.dataset import CropDataset, EpochSampler, FrameSource, index_crops, split_crops
 from factory.train.loop import TrainConfig, evaluate_losses, evaluate_poses, train_epoch
-from factory.train.metrics import summarize
+from factory.train.metrics import Estimate, bop_scores, summarize
 from factory.train.model import Pix2PoseNet, count_parameters
 from factory.train.plots import box_plot, qualitative_panel, stack_rows
 from jobs.common import CONF_DIR, JobFailed, entry_point, stage_config
+from jobs.eval import image_ground_truths
 from jobs.train_data import open_frame_source
+from storage.bop import bop_obj_id
+from storage.bop_results import write_results, write_targets
 from storage.images import write_png
 
 log = logging.getLogger("poseforge.train")
@@ -164,6 +167,40 @@ def write_figures(out_dir: Path, records: list[dict], samples: list[dict], names
     return written
 
 
+def image_id(source: FrameSource, index: int) -> tuple[int, int]:
+    """(scene_id, im_id) of frame ``index`` as a BOP folder names it: the source's ``image_id``
+    where it has one (``storage.bop.BopDataset``), else scene 0 and the frame index."""
+    named = getattr(source, "image_id", None)
+    return tuple(int(v) for v in named(index)) if named is not None else (0, int(index))
+
+
+def bop_evaluation(source: FrameSource, dataset: CropDataset, records: list[dict]):
+    """The BOP view of an evaluation: (estimates, ground truths, targets, scoring objects).
+
+    Every test crop is a target of its image (``inst_count`` = the crops of that image and
+    BOP obj_id); its pose, if found, an estimate scored by its PnP inliers. The ground truths
+    are every target instance of the test images, so ``forge-eval`` on the written
+    ``results.csv`` and ``targets.json`` against the same frames as a BOP folder reproduces
+    ``bop_scores`` of these.
+    """
+    by_image: dict[int, list[dict]] = {}
+    for rec in records:
+        by_image.setdefault(dataset.refs[rec["item"]].index, []).append(rec)
+    estimates, gts, targets, objects = [], [], {}, {}
+    for index, recs in sorted(by_image.items()):
+        scene_id, im_id = image_id(source, index)
+        crop = dataset.plain_crop(recs[0]["item"])
+        image_gts, bases = image_ground_truths(source.instances(index), scene_id, im_id, crop.K, crop.image_width)
+        gts += image_gts
+        objects.update({i: source.objects[base] for i, base in bases.items()})
+        for rec in recs:
+            obj = bop_obj_id(rec["obj_id"], rec["variant_id"])
+            targets[(scene_id, im_id, obj)] = targets.get((scene_id, im_id, obj), 0) + 1
+            if rec["T_est"] is not None:
+                estimates.append(Estimate(scene_id, im_id, obj, float(rec["n_inliers"]), np.asarray(rec["T_est"])))
+    return estimates, gts, targets, objects
+
+
 def run_training(data: str, source: FrameSource, config: TrainConfig, out_dir: str, device: torch.device, *,
                  keep_checkpoints: int = 2) -> dict:
     """Train (or resume) and evaluate; returns the metrics written to ``out_dir/metrics.json``.
@@ -250,6 +287,11 @@ def run_training(data: str, source: FrameSource, config: TrainConfig, out_dir: s
                                       n_samples=config.eval.n_panels)
     names = _object_names(source)
     metrics = summarize(records, names)
+    estimates, gts, targets, bop_objects = bop_evaluation(source, datasets["test"], records)
+    metrics["bop"] = bop_scores(estimates, gts, targets, bop_objects, {i: e.name for i, e in bop_objects.items()})
+    metrics.update(ar_mssd=metrics["bop"]["ar_mssd"], ar_mspd=metrics["bop"]["ar_mspd"])
+    write_results(out / "results.csv", estimates)
+    write_targets(out / "targets.json", targets)
     metrics.update(thesis_reference=THESIS_REFERENCE, epochs=len(history), device=str(device),
                    crops={k: len(v) for k, v in splits.items()},
                    final_train_loss=history[-1]["train"]["loss"] if history else None,
@@ -259,9 +301,9 @@ def run_training(data: str, source: FrameSource, config: TrainConfig, out_dir: s
     _write_json(out / "records.json", records)
     figures = write_figures(out, records, samples, names)
     log.info("evaluated %d test crops in %.1f s: median te %s mm, median re %s deg, ADD(-S) recall %.3f, "
-             "pose found %.3f; wrote metrics.json, %s", len(records), time.perf_counter() - start,
-             _fmt(metrics["median_te_mm"]), _fmt(metrics["median_re_deg"]), metrics["add_recall"],
-             metrics["pose_found"], ", ".join(figures))
+             "AR_MSSD %.3f, AR_MSPD %.3f, pose found %.3f; wrote metrics.json, results.csv, targets.json, %s",
+             len(records), time.perf_counter() - start, _fmt(metrics["median_te_mm"]), _fmt(metrics["median_re_deg"]),
+             metrics["add_recall"], metrics["ar_mssd"], metrics["ar_mspd"], metrics["pose_found"], ", ".join(figures))
     return metrics
 
 

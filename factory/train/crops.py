@@ -58,6 +58,7 @@ class Crop:
     source pixel, see ``sample_surface``).
     crop_to_image : (2, 3) float64, crop pixel (u, v, 1) -> full-image pixel (x, y).
     K : (3, 3) float64.  T_m2c : (4, 4) float64, metres, model (the variant's frame) -> camera.
+    image_width : pixels, the full image's (BOP's MSPD thresholds scale with it).
     """
 
     rgb: np.ndarray
@@ -69,6 +70,7 @@ class Crop:
     obj_id: int
     variant_id: int
     instance_id: int
+    image_width: int
 
     @property
     def size(self) -> int:
@@ -203,7 +205,8 @@ def extract_crop(frame: Frame, instance: InstanceGT, bbox_min: np.ndarray, bbox_
     xyz_n[~mask] = 0.0
     return Crop(rgb=np.ascontiguousarray(rgb), xyz=xyz_n, mask=mask, crop_to_image=A,
                 K=np.asarray(frame.K, np.float64), T_m2c=np.asarray(instance.T_m2c, np.float64),
-                obj_id=int(instance.obj_id), variant_id=int(instance.variant_id), instance_id=int(instance.instance_id))
+                obj_id=int(instance.obj_id), variant_id=int(instance.variant_id), instance_id=int(instance.instance_id),
+                image_width=int(frame.rgb.shape[1]))
 
 
 def qualifies(instance: InstanceGT, config: CropConfig) -> bool:

@@ -139,7 +139,8 @@ def evaluate_losses(model: torch.nn.Module, loader, loss_config: LossConfig, dev
 @torch.no_grad()
 def evaluate_poses(model: torch.nn.Module, loader, objects: Mapping[int, ObjectEntry], pnp: PnPConfig,
                    device: torch.device, *, seed: int = 0, n_samples: int = 0) -> tuple[list[dict], list[dict]]:
-    """Per-crop records (obj_id, variant_id, item, pose errors, coord_err (3,) in 0-255; with a
+    """Per-crop records (obj_id, variant_id, item, pose errors, T_est (4x4 nested list, metres, or
+    None), n_inliers, coord_err (3,) in 0-255; with a
     translation head the pose takes its translation from the SITE and ``pnp_te_mm`` /
     ``pnp_add_mm`` keep the errors of PnP's own translation) and up to
     ``n_samples`` evenly spread samples (numpy rgb, pred/gt xyz, masks, record) for panels.
@@ -177,7 +178,7 @@ def evaluate_poses(model: torch.nn.Module, loader, objects: Mapping[int, ObjectE
             rec = pose_record(T_est, T_gt, entry)
             rec.update(pnp_only)
             rec.update(obj_id=obj_id, variant_id=int(batch["variant_id"][k]), item=item, reason=est.reason,
-                       n_inliers=est.n_inliers,
+                       n_inliers=est.n_inliers, T_est=None if T_est is None else T_est.tolist(),
                        coord_err=coordinate_error_255(xyz[k], gt_xyz, gt_mask, batch["sym_A"][k].numpy(),
                                                       batch["sym_b"][k].numpy()).tolist())
             records.append(rec)

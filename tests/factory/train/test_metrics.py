@@ -3,7 +3,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from factory.train.dataset import ObjectEntry, normalised_symmetries
-from factory.train.metrics import (add_error, adds_error, coordinate_error_255, pose_record, rotation_error_deg,
+from factory.train.metrics import (Estimate, GroundTruth, add_error, adds_error, bop_scores, bop_symmetries,
+                                   coordinate_error_255, mspd_px, mssd_mm, pose_record, rotation_error_deg,
                                    summarize, translation_error_mm)
 
 
@@ -100,3 +101,75 @@ def test_summarize_medians_per_object_and_failures():
     assert s["per_object"]["1"]["name"] == "can" and s["per_object"]["1"]["add_recall"] == pytest.approx(0.5)
     assert s["per_object"]["2"]["te_mm"]["median"] is None
     assert s["overall"]["coord_err_255"]["R"]["median"] == pytest.approx(30.0)
+
+
+def corners(a: float, b: float, c: float) -> np.ndarray:
+    return np.array([[x, y, z] for x in (-a, a) for y in (-b, b) for z in (-c, c)])
+
+
+def entry_of(points: np.ndarray, **symmetries) -> ObjectEntry:
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    diameter = float(np.linalg.norm(points[:, None] - points[None], axis=2).max())
+    return ObjectEntry(1, lo, hi - lo, diameter, points, **symmetries)
+
+
+def test_mssd_and_mspd_of_a_box_with_a_half_turn_symmetry_match_hand_computation():
+    a, b, c = 0.05, 0.03, 0.1
+    box = entry_of(corners(a, b, c), symmetries_discrete=rot_z(np.pi)[None])
+    T_gt = pose([0, 0, 0], [0.0, 0.0, 0.5])
+    delta = np.radians(4.0)
+    T_est = T_gt @ rot_z(np.pi + delta)
+    rho = np.hypot(a, b)  # every corner's distance from the symmetry axis
+    assert mssd_mm(T_est, T_gt, box.points, bop_symmetries(box)) == pytest.approx(2 * rho * np.sin(delta / 2) * 1e3)
+    plain = entry_of(corners(a, b, c))
+    assert mssd_mm(T_est, T_gt, plain.points, bop_symmetries(plain)) == pytest.approx(
+        2 * rho * np.cos(delta / 2) * 1e3)
+    K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+    shifted = T_gt.copy()
+    shifted[0, 3] += 0.004
+    # a sideways shift d moves a point at depth z by f d / z pixels: most at the near face, z = 0.5 - c
+    assert mspd_px(shifted, T_gt, K, box.points, bop_symmetries(box)) == pytest.approx(600 * 0.004 / (0.5 - c))
+
+
+def test_mssd_of_a_cylinder_ignores_the_spin_about_its_axis():
+    angles = np.linspace(0, 2 * np.pi, 36, endpoint=False)
+    ring = np.stack([0.03 * np.cos(angles), 0.03 * np.sin(angles), np.zeros_like(angles)], axis=1)
+    cylinder = entry_of(np.concatenate([ring + [0, 0, -0.06], ring + [0, 0, 0.06]]),
+                        symmetries_continuous=({"axis": [0.0, 0.0, 1.0], "offset": [0.0, 0.0, 0.0]},))
+    syms = bop_symmetries(cylinder)
+    assert len(syms) == int(np.ceil(np.pi / 0.01))
+    T_gt = pose([0.4, -0.2, 0.1], [0.02, 0.0, 0.6])
+    T_est = T_gt @ pose([0, 0, 2 * np.pi * 40 / len(syms)], [0.0, 0.0, 0.005])  # on BOP's grid, 5 mm along the axis
+    assert mssd_mm(T_est, T_gt, cylinder.points, syms) == pytest.approx(5.0)
+    spun = T_gt @ rot_z(1.2345)  # off the grid: at most half a step of arc at the rim
+    assert mssd_mm(spun, T_gt, cylinder.points, syms) <= 0.03 * np.pi / len(syms) * 1e3 + 1e-9
+    assert mssd_mm(spun, T_gt, cylinder.points, syms[:1]) > 30.0
+
+
+def test_bop_scores_average_recall_over_the_thresholds_and_match_by_score():
+    box = entry_of(corners(0.05, 0.03, 0.1))
+    D = box.diameter
+    K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+    T = pose([0.1, 0.2, 0.3], [0.0, 0.0, 0.8])
+
+    def along_z(d):
+        moved = T.copy()
+        moved[2, 3] += d
+        return moved
+
+    gts = [GroundTruth(1, 0, 0, 1, T, K, 640), GroundTruth(1, 1, 0, 1, T, K, 640),
+           GroundTruth(1, 1, 1, 1, along_z(0.3), K, 640, visib_fract=0.05)]
+    ests = [Estimate(1, 0, 1, 0.9, along_z(0.12 * D)),  # MSSD 0.12 D: within 8 of the 10 thresholds
+            Estimate(1, 0, 1, 0.1, T),  # a second estimate for one instance asked for: dropped
+            Estimate(1, 1, 1, 0.5, along_z(0.3))]  # matches image 1's barely visible gt: counts for nothing
+    scores = bop_scores(ests, gts, targets={(1, 0, 1): 1, (1, 1, 1): 2, (1, 2, 1): 1}, objects={1: box})
+    assert scores["n_targets"] == 2  # image 1 has one valid gt; image 2 none
+    assert scores["recall_mssd"] == pytest.approx([0.0, 0.0] + [0.5] * 8)
+    assert scores["ar_mssd"] == pytest.approx(0.4)
+    assert scores["add_recall"] == 0.0 and scores["n_paired"] == 1
+    assert scores["te_mm"]["median"] == pytest.approx(0.12 * D * 1000)
+    # the same estimate, scaled image width: MSPD thresholds grow with width / 640
+    mspd = mspd_px(along_z(0.12 * D), T, K, box.points, bop_symmetries(box))
+    wide = bop_scores(ests[:1], [GroundTruth(1, 0, 0, 1, T, K, 1280)], {(1, 0, 1): 1}, {1: box})
+    assert wide["recall_mspd"] == [float(mspd < 10.0 * k) for k in range(1, 11)]
+    assert scores["per_object"]["1"]["ar_mssd"] == scores["ar_mssd"]
