@@ -1,0 +1,14 @@
+# RGB from Blender's Cycles path tracer (install: make cycles); depth, masks, xyz, normals and GT still
+# come from our renderer, byte for byte as under render=default. Our renderer's own RGB is discarded,
+# so its shadow rays are switched off. Options: factory.cycles.CyclesConfig.
+backend: cycles
+shadows: false
+visib_delta: 0.005
+cycles:
+  samples: 16
+  adaptive_threshold: 0.05
+  denoiser: oidn
+  denoise_quality: fast
+  max_bounces: 3
+  device: auto
+  threads: 0
