@@ -16,7 +16,8 @@ import cv2
 import numpy as np
 
 from factory import amodal, shading
-from factory.config import require, require_range
+from factory.config import require, require_choice, require_range
+from factory.cycles import CyclesConfig, require_bpy
 from factory.frame import MAX_INSTANCES, Frame, InstanceGT
 from factory.gt import bbox_from_corners, visib_fraction
 from factory.objects.model import ObjectModel
@@ -41,8 +42,13 @@ class RenderConfig:
     noise_std: List[float] = field(default_factory=lambda: [0.0, 0.02])  # sensor noise, fraction of 255
     blur_prob: float = 0.2
     blur_sigma: List[float] = field(default_factory=lambda: [0.3, 1.0])
+    backend: str = "default"  # RGB from: default (this renderer) | cycles (factory.cycles); GT is always ours
+    cycles: CyclesConfig = field(default_factory=CyclesConfig)
 
     def __post_init__(self):
+        require_choice(self.backend, "backend", ["default", "cycles"])
+        if self.backend == "cycles":
+            require_bpy("backend")
         require_range(self.n_lights, "n_lights", low=1, high=8)
         for key in ("light_intensity", "light_height", "ambient", "noise_std", "blur_sigma"):
             require_range(getattr(self, key), key, low=0.0)

@@ -15,6 +15,7 @@ import numpy as np
 
 from factory.cameras import CameraConfig, intrinsics, sample_views
 from factory.config import require, require_range
+from factory.cycles import CyclesRenderer
 from factory.frame import MAX_INSTANCES, Frame
 from factory.objects.model import ObjectModel
 from factory.physics import BodySpec, PhysicsConfig, ShapeCache, box_geometry, drop
@@ -93,10 +94,16 @@ class Scene:
     dropped: int
     drop_summary: str
     timings: dict = field(default_factory=dict)
+    cycles: Optional[CyclesRenderer] = None  # render.backend=cycles: the RGB comes from here, GT from ``renderer``
 
     def frames(self, *, rng: np.random.Generator) -> Iterator[Frame]:
         for T_w2c in self.views:
-            yield self.renderer.render(self.K, T_w2c, self.width, self.height, rng=rng, timings=self.timings)
+            frame = self.renderer.render(self.K, T_w2c, self.width, self.height, rng=rng, timings=self.timings)
+            if self.cycles is not None:
+                start = time.perf_counter()
+                frame.rgb = self.cycles.render(self.K, T_w2c, self.width, self.height, rng=rng)
+                self.timings["cycles"] = self.timings.get("cycles", 0.0) + time.perf_counter() - start
+            yield frame
 
 
 def _choose_targets(targets: Sequence[TargetSource], n: int, *, rng: np.random.Generator) -> list[tuple[TargetSource, int]]:
@@ -178,8 +185,12 @@ def build_scene(targets: Sequence[TargetSource], distractors: Sequence[ObjectMod
         return bool(renderer.instances_seen(K, T_w2c, camera_cfg.width, camera_cfg.height) & target_ids)
 
     views = sample_views(camera_cfg, rng=view_rng, center=center, accept=shows_a_target)
+    cycles = None
+    if render_cfg.backend == "cycles":  # its own child generator: every draw above stays the same
+        cycles = CyclesRenderer(surfaces, lights, render_cfg.cycles, rng=rng.spawn(1)[0], focus=center)
     return Scene(objects=kept, renderer=renderer, K=K, views=views, width=camera_cfg.width, height=camera_cfg.height,
-                 dropped=int((~result.kept).sum()), drop_summary=result.summary(), timings={"physics": physics_seconds})
+                 dropped=int((~result.kept).sum()), drop_summary=result.summary(), timings={"physics": physics_seconds},
+                 cycles=cycles)
 
 
 def make_scene(targets: Sequence[TargetSource], distractors: Sequence[ObjectModel], scene_cfg: SceneConfig,
