@@ -1,12 +1,16 @@
-"""CPU ray-cast renderer with full BOP ground truth (Embree via embreex; no OpenGL, no GPU).
+"""CPU renderer with full BOP ground truth: a z-buffer rasteriser for what each pixel sees,
+Embree (embreex) for shadow rays; no OpenGL, no GPU.
 
 A ``SceneRenderer`` builds one BVH and the concatenated surface tables once per scene and
-renders any number of views from them: primary rays (Embree), per-pixel attributes, shadow
-rays (Embree, adaptive: ``RenderConfig.shadow_step``) and shading in fused numba kernels
-(``factory.shading``), then each object's amodal silhouette and BOP counts
-(``factory.amodal``). Pixel (u, v) is the ray through ``K^-1 [u, v, 1]``, so
-``cv2.projectPoints`` of a model point lands on the pixel that sees it; since that ray has
-z = 1 in the camera frame, its ray parameter is the z-depth.
+renders any number of views from them: primary visibility (``factory.raster``: each object
+rasterised alone on BOP's 3x canvas for its amodal silhouette, composited with the scenery,
+then each pixel's hit computed as Embree would; ``render(..., embree=True)`` casts the primary
+rays with Embree instead, the reference), per-pixel attributes, shadow rays (Embree, adaptive:
+``RenderConfig.shadow_step``) and shading in fused numba kernels (``factory.shading``), then
+each object's silhouette, visible mask and BOP counts (``factory.amodal``). Pixel (u, v) is
+the ray through ``K^-1 [u, v, 1]``, so ``cv2.projectPoints`` of a model point lands on the
+pixel that sees it; since that ray has z = 1 in the camera frame, its ray parameter is the
+z-depth.
 """
 import time
 from dataclasses import dataclass, field
@@ -15,13 +19,13 @@ from typing import List, Optional
 import cv2
 import numpy as np
 
-from factory import amodal, shading
+from factory import amodal, raster, shading
 from factory.config import require, require_choice, require_range
 from factory.cycles import CyclesConfig, require_bpy
 from factory.frame import MAX_INSTANCES, Frame, InstanceGT
 from factory.gt import bbox_from_corners, visib_fraction
 from factory.objects.model import ObjectModel
-from factory.raycast import RayScene
+from factory.raycast import Hits, RayScene
 
 SHADOW_EPS = 2e-4  # metres: shadow-ray origins step off the surface by this much
 
@@ -148,6 +152,7 @@ class SceneRenderer:
                 instance_id=surface.instance_id, specular=surface.specular, shininess=surface.shininess))
         self.tables = shading.build_tables(inputs)
         self.scene = RayScene([(p.vertices, p.surface.model.faces) for p in self.placed])
+        self._world_vertices = np.concatenate([p.vertices for p in self.placed]) if self.placed else np.zeros((0, 3), np.float32)
         self.objects = [p for p in self.placed if p.surface.instance_id > 0]
         self._rays: dict = {}
 
@@ -157,27 +162,61 @@ class SceneRenderer:
             self._rays = {key: pixel_rays(K, width, height)}
         return self._rays[key]
 
-    def _cast(self, T_w2c: np.ndarray, rays_cam: np.ndarray):
+    def _eye_and_directions(self, T_w2c: np.ndarray, rays_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         R_c2w = T_w2c[:3, :3].T
-        eye = -R_c2w @ T_w2c[:3, 3]
-        dirs = rotate(R_c2w.astype(np.float32), rays_cam)
+        return -R_c2w @ T_w2c[:3, 3], rotate(R_c2w.astype(np.float32), rays_cam)
+
+    def _cast(self, eye: np.ndarray, dirs: np.ndarray) -> Hits:
         origins = np.empty_like(dirs)
         origins[:] = eye
-        return self.scene.first_hits(origins, dirs), eye, dirs
+        return self.scene.first_hits(origins, dirs)
 
     def instances_seen(self, K: np.ndarray, T_w2c: np.ndarray, width: int, height: int, step: int = 8) -> set[int]:
         """Instance ids hit by a sparse grid of primary rays (a cheap visibility test for views)."""
         rays = self._frame_rays(K, width, height).reshape(height, width, 3)[step // 2::step, step // 2::step].reshape(-1, 3)
-        hits, _, _ = self._cast(T_w2c, rays)
+        hits = self._cast(*self._eye_and_directions(T_w2c, rays))
         geoms = np.unique(hits.geom[hits.hit])
         return {self.placed[g].surface.instance_id for g in geoms if self.placed[g].surface.instance_id > 0}
 
+    def _primary(self, K: np.ndarray, T_w2c: np.ndarray, eye: np.ndarray, dirs: np.ndarray, width: int, height: int,
+                 embree: bool) -> tuple[Hits, list]:
+        """The first hit of every pixel's ray, and each object's amodal part (zbuf, face, x_lo, y_lo).
+
+        Objects are rasterised alone on the 3x canvas (the amodal pass needs that anyway) and
+        composited, scenery straight into the image's z-buffer, in surface order; each kept
+        face's hit is then computed as Embree would (``raster.resolve_hits``). ``embree``: cast
+        the primary rays with Embree instead, the reference the tests hold the raster to.
+        """
+        zbuf = np.full((height, width), np.inf)
+        face = np.full((height, width), -1, np.int32)
+        parts = []
+        for g, placed in enumerate(self.placed):
+            T_m2c = T_w2c @ placed.surface.T_world_model
+            offset = int(self.tables.face_start[g])
+            if placed.surface.instance_id > 0:
+                part = amodal.object_depth(placed.vertices_model, placed.faces, T_m2c, K, width, height, offset)
+                raster.composite(*part, zbuf, face)
+                parts.append(part)
+            elif not embree:
+                raster.raster_faces(*raster.project_vertices(placed.vertices_model, T_m2c, K), placed.faces, K, 0, 0,
+                                    zbuf, face, offset)
+        if embree:
+            return self._cast(eye, dirs), parts
+        hits = raster.resolve_hits(face.reshape(-1), zbuf.reshape(-1), self.tables.face_start, self.tables.faces,
+                                   self._world_vertices, eye.astype(np.float32), dirs)
+        return Hits(*hits), parts
+
     def render(self, K: np.ndarray, T_w2c: np.ndarray, width: int, height: int, *, rng: np.random.Generator,
-               timings: Optional[dict] = None) -> Frame:
-        """One view: rgb, depth, instance ids, canonical xyz, object normals, masks and the BOP GT of every object."""
+               timings: Optional[dict] = None, embree: bool = False) -> Frame:
+        """One view: rgb, depth, instance ids, canonical xyz, object normals, masks and the BOP GT of every object.
+
+        ``embree``: primary visibility by Embree ray casting (the reference; see ``_primary``).
+        """
         clock = time.perf_counter
         t0 = clock()
-        hits, eye, dirs = self._cast(T_w2c, self._frame_rays(K, width, height))
+        K64 = np.asarray(K, np.float64)
+        eye, dirs = self._eye_and_directions(T_w2c, self._frame_rays(K, width, height))
+        hits, parts = self._primary(K64, T_w2c, eye, dirs, width, height, embree)
         t1 = clock()
         eye32 = eye.astype(np.float32)
         depth, instance, xyz, points, normals, albedo, normal_cam = shading.surface_attributes(
@@ -193,13 +232,12 @@ class SceneRenderer:
         instance_img = instance.reshape(height, width)
         amodal_bits = np.zeros((height, width), np.uint64)
         visib_bits = np.zeros((height, width), np.uint64)
-        K64 = np.asarray(K, np.float64)
         Kinv = np.linalg.inv(K64)
-        gts = [self._instance_gt(placed, K64, Kinv, T_w2c, depth_img, instance_img, amodal_bits, visib_bits)
-               for placed in self.objects]
+        gts = [self._instance_gt(placed, part, Kinv, T_w2c, depth_img, instance_img, amodal_bits, visib_bits)
+               for placed, part in zip(self.objects, parts)]
         t4 = clock()
         if timings is not None:
-            for key, value in (("raycast", t1 - t0), ("surface", t2 - t1), ("shadows", t_shadows - t2),
+            for key, value in (("visibility", t1 - t0), ("surface", t2 - t1), ("shadows", t_shadows - t2),
                                ("shading", t3 - t_shadows), ("amodal_gt", t4 - t3)):
                 timings[key] = timings.get(key, 0.0) + value
         return Frame(rgb=rgb, depth=depth_img, instance=instance_img, xyz=xyz.reshape(height, width, 3),
@@ -235,15 +273,13 @@ class SceneRenderer:
             img = cv2.GaussianBlur(img, (0, 0), float(rng.uniform(*self.cfg.blur_sigma)))
         return (np.clip(img, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
-    def _instance_gt(self, placed: _Placed, K, Kinv, T_w2c, depth, instance, amodal_bits, visib_bits) -> InstanceGT:
-        """Amodal silhouette on BOP's 3x canvas, visible mask by the depth test, and the counts."""
+    def _instance_gt(self, placed: _Placed, part, Kinv, T_w2c, depth, instance, amodal_bits, visib_bits) -> InstanceGT:
+        """Amodal silhouette on BOP's 3x canvas (``part``: the object's own z-buffer from
+        ``_primary``), visible mask by the depth test, and the counts."""
         s = placed.surface
-        k = s.instance_id
-        height, width = depth.shape
-        T_m2c = T_w2c @ s.T_world_model
-        zbuf, x_lo, y_lo = amodal.object_depth(placed.vertices_model, placed.faces, T_m2c, K, width, height)
+        zbuf, _, x_lo, y_lo = part
         px_all, px_valid, px_visib, box_all, box_visib = amodal.silhouette_gt(
-            Kinv, x_lo, y_lo, zbuf, depth, instance, k, self.cfg.visib_delta, amodal_bits, visib_bits)
-        return InstanceGT(k, s.obj_id, s.variant_id, s.is_target, T_m2c, bbox_from_corners(*box_all),
-                          bbox_from_corners(*box_visib), px_all, px_valid, px_visib, visib_fraction(px_visib, px_all))
-
+            Kinv, x_lo, y_lo, zbuf, depth, instance, s.instance_id, self.cfg.visib_delta, amodal_bits, visib_bits)
+        return InstanceGT(s.instance_id, s.obj_id, s.variant_id, s.is_target, T_w2c @ s.T_world_model,
+                          bbox_from_corners(*box_all), bbox_from_corners(*box_visib), px_all, px_valid, px_visib,
+                          visib_fraction(px_visib, px_all))

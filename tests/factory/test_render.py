@@ -179,3 +179,40 @@ def test_agrees_with_pybullet_tinyrenderer(household):
         assert iou > 0.95, (k, iou)
     both = (frame.depth > 0) & (depth > 0) & (frame.instance == instance)
     assert np.median(np.abs(frame.depth[both] - depth[both])) < 2e-3
+
+
+@pytest.fixture(scope="module")
+def cluttered_scene(household):
+    """A benchmark-like settled scene (7 household targets + 3 distractors in the textured box), small views."""
+    from factory.cameras import CameraConfig
+    from factory.render import RenderConfig
+    from factory.rng import derive_rng
+    from factory.scene import SceneConfig, TargetSource, build_scene
+    targets = [TargetSource(model, 0, lambda i: None) for model in household]
+    distractors = [mesh_model(trimesh.creation.icosphere(subdivisions=2, radius=0.04), obj_id=90),
+                   mesh_model(trimesh.creation.box((0.05, 0.08, 0.03)), obj_id=91)]
+    return build_scene(targets, distractors, SceneConfig(n_targets=7, n_distractors=3),
+                       CameraConfig(width=320, height=240, fx=300.0, fy=300.0, n_views=3), RenderConfig(),
+                       rng=derive_rng(3, "raster-vs-embree", 0))
+
+
+def test_rasterised_primary_visibility_matches_embree(cluttered_scene):
+    """The z-buffer's visibility is Embree's: the same pixel -> surface map, masks and BOP GT; depth,
+    xyz and points differ only by Embree's float32 rounding (the raster's hit is the same ray's in float64)."""
+    scene = cluttered_scene
+    for T_w2c in scene.views:
+        ours, ref = (scene.renderer.render(scene.K, T_w2c, scene.width, scene.height, rng=np.random.default_rng(0),
+                                           embree=embree) for embree in (False, True))
+        assert (ours.instance > 0).mean() > 0.1
+        assert np.array_equal(ours.instance, ref.instance)
+        assert np.array_equal(ours.depth > 0, ref.depth > 0)
+        assert np.array_equal(ours.amodal_bits, ref.amodal_bits) and np.array_equal(ours.visib_bits, ref.visib_bits)
+        for a, b in zip(ours.instances, ref.instances):
+            assert (a.bbox_obj, a.bbox_visib, a.px_count_all, a.px_count_valid, a.px_count_visib) == \
+                (b.bbox_obj, b.bbox_visib, b.px_count_all, b.px_count_valid, b.px_count_visib)
+        seen = ref.depth > 0
+        assert np.abs(ours.depth[seen] / ref.depth[seen] - 1).max() < 1e-5
+        assert np.abs(ours.xyz - ref.xyz).max() < 2e-5  # metres
+        other_face = np.abs(ours.normal - ref.normal).max(-1) > 1e-6  # a shared edge's pixel taken by its other face
+        assert other_face.mean() < 1e-3
+        assert (np.abs(ours.rgb.astype(int) - ref.rgb).max(-1) > 2).mean() < 1e-3
