@@ -55,6 +55,7 @@ from factory.gt import bbox_from_mask
 from factory.objects.model import ObjectModel, diameter
 from factory.raycast import RayScene
 from storage import schema
+from storage.schema import XYZ_LEVELS, decode_xyz, encode_xyz
 from storage.images import decode_image, encode_image
 from storage.location import Location
 from storage.meshes import ply_bytes, split_uv_seams
@@ -65,10 +66,8 @@ from storage.shards import ShardReader
 DEFAULT_SPLIT = "train_pbr"
 VARIANT_ID_FACTOR = 1000
 MAX_VARIANT_ID = 998  # 1000 * b + 998 + 1 stays below 1000 * (b + 1) + 1, the first variant id of b + 1
-XYZ_LEVELS = 65534  # encoded value = 1 + round(XYZ_LEVELS * normalised), 0 = no value
 DEPTH_SCALE = schema.DEPTH_SCALE_MM
 VISIB_FRACT_IGNORE = 0.1  # bop_toolkit's calc_gt_coco: ignore instances less visible than this
-READ_BLOCK = 8  # frames decoded per zarr call while exporting
 
 SCENE_RE = re.compile(r"^\d{6}$")
 PARTIAL_DIR = ".partial"
@@ -234,44 +233,16 @@ def mask_png(mask: np.ndarray) -> bytes:
     return buffer.tobytes()
 
 
-def instance_masks(amodal_bits: np.ndarray, visib_bits: np.ndarray, gt: InstanceGT, depth: np.ndarray
-                   ) -> Tuple[np.ndarray, np.ndarray]:
-    """(full silhouette, visible mask), (H, W) bool, of instance ``gt`` from a frame's bit planes.
-
-    Only the window of the stored bbox_obj (cut to the image) is unpacked; the stored counts
-    confirm that window holds every pixel (px_count_valid: silhouette pixels with depth;
-    px_count_visib), else the whole plane is read.
-    """
-    height, width = amodal_bits.shape
-    full, seen = np.zeros((height, width), bool), np.zeros((height, width), bool)
+def gt_mask(bits: np.ndarray, gt: InstanceGT) -> np.ndarray:
+    """(H, W) bool mask of instance ``gt`` in a frame's (H, W) uint64 bit planes. Only the window
+    of its bbox_obj cut to the image is unpacked: its silhouette, and so its visible part, lie in it."""
+    height, width = bits.shape
+    out = np.zeros((height, width), bool)
     x, y, w, h = clip_bbox(gt.bbox_obj, width, height)
     if w >= 0:
         window = (slice(y, y + h + 1), slice(x, x + w + 1))
-        full[window] = bit_plane(amodal_bits[window], gt.instance_id)
-        seen[window] = bit_plane(visib_bits[window], gt.instance_id)
-        valid = int((full[window] & (depth[window] > 0)).sum())
-        if valid == gt.px_count_valid and int(seen[window].sum()) == gt.px_count_visib:
-            return full, seen
-    elif gt.px_count_valid == 0 and gt.px_count_visib == 0:
-        return full, seen
-    return bit_plane(amodal_bits, gt.instance_id), bit_plane(visib_bits, gt.instance_id)
-
-
-def encode_xyz(xyz_m: np.ndarray, owner: np.ndarray, lo_mm: np.ndarray, size_mm: np.ndarray) -> np.ndarray:
-    """(h, w, 3) uint16 xyz PNG content: canonical coordinates ``xyz_m`` (metres) where ``owner``, else 0."""
-    scale = XYZ_LEVELS * 1000.0 / np.maximum(np.asarray(size_mm, np.float64), 1e-9)
-    offset = 1.0 - np.asarray(lo_mm, np.float64) * scale / 1000.0
-    out = np.zeros(owner.shape + (3,), np.uint16)
-    values = xyz_m[owner].astype(np.float64) * scale + offset
-    out[owner] = np.clip(np.rint(values), 1, XYZ_LEVELS + 1)
+        out[window] = bit_plane(bits[window], gt.instance_id)
     return out
-
-
-def decode_xyz(coded: np.ndarray, lo_mm: np.ndarray, size_mm: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-    """Inverse of ``encode_xyz``: ((h, w, 3) float32 metres, (h, w) bool where a value is stored)."""
-    has = coded.any(axis=-1)
-    xyz = (lo_mm + size_mm * (coded.astype(np.float64) - 1.0) / XYZ_LEVELS) / 1000.0
-    return np.where(has[..., None], xyz, 0.0).astype(np.float32), has
 
 
 # ---------------------------------------------------------------------------------------------
@@ -438,45 +409,70 @@ def _coco_header(config: BopExportConfig, dataset_name: str, date: str, obj_ids:
             "images": [], "annotations": []}
 
 
+def bop_file_name(channel: schema.Channel, im_id: int, gt_id: Optional[int] = None, ext: str = "png") -> str:
+    """The file of ``channel`` (a ``schema.BOP_CHANNELS`` entry) for image ``im_id`` (and gt ``gt_id``);
+    ``ext``: the rgb format (every other file is a PNG)."""
+    if channel.bop.per == "gt":
+        return mask_name(channel.bop.folder, im_id, gt_id)
+    return f"{channel.bop.folder}/{im_id:06d}.{ext if channel.bop.content == 'rgb' else 'png'}"
+
+
+def gt_window(gt: InstanceGT) -> Tuple[slice, slice]:
+    """The (rows, columns) of gt's ``bbox_visib`` (``h + 1`` x ``w + 1`` pixels), the crop of its coded files."""
+    x, y, w, h = gt.bbox_visib
+    return slice(y, y + h + 1), slice(x, x + w + 1)
+
+
+def gt_context(owner: np.ndarray, normalisation: Optional[Mapping[int, dict]], obj_id: int) -> schema.GtContext:
+    """A coded file's context: the owned pixels of its crop and the base object's xyz normalisation (mm)."""
+    norm = (normalisation or {}).get(obj_id)
+    if norm is None:
+        return schema.GtContext(owner)
+    return schema.GtContext(owner, np.asarray(norm["min"], np.float64), np.asarray(norm["size"], np.float64))
+
+
+def _image_file(channel: schema.Channel, value: np.ndarray, config: BopExportConfig) -> bytes:
+    """Bytes of a per-image file: rgb as the export's format, depth (stored 0.1 mm) as a 16-bit PNG."""
+    if channel.bop.content == "rgb":
+        return encode_image(value, f".{config.rgb_format}", jpeg_quality=config.jpeg_quality)
+    return encode_image(value, ".png")
+
+
 def export_shard(root: Path, reader, config: BopExportConfig, *, dataset_name: str, date: str,
                  normalisation: Optional[Mapping[int, dict]] = None) -> dict:
     """Write the committed shard of ``reader`` (a ``storage.shards.ShardReader``) as scene folder
     ``split/<shard_id:06d>`` of the BOP dataset at ``root``; returns its export record.
 
-    Depth is the stored uint16 as is (0.1 mm steps = BOP's PBR depth_scale); masks come from the
-    stored bit planes; gt_info is the store's table (computed once, at render time). The scene is
-    assembled in ``root/.partial`` and renamed into place whole. ``normalisation``: base obj_id ->
-    {"min", "size"} mm (``models/xyz_normalisation.json``), needed when ``config.xyz``.
+    Every channel of ``schema.BOP_CHANNELS`` is written: per-image files from the stored arrays
+    (depth is the stored uint16 as is: 0.1 mm steps = BOP's PBR depth_scale), gt masks from the
+    stored bit planes, coded files (xyz/) by their channel's kernel; gt_info is the store's table
+    (computed once, at render time). The scene is assembled in ``root/.partial`` and renamed into
+    place whole. ``normalisation``: base obj_id -> {"min", "size"} mm (``models/xyz_normalisation.json``),
+    needed when ``config.xyz``.
     """
     root = Path(root)
     shard_id = int(reader.shard_id)
     if config.xyz and normalisation is None:
         raise ValueError("export_shard: config.xyz needs the models' xyz normalisation (write the models first)")
     work = root / PARTIAL_DIR / f"{config.split}-{shard_id:06d}-{uuid.uuid4().hex[:12]}"
-    folders = ["rgb", "depth", "mask", "mask_visib"] + (["xyz"] if config.xyz else [])
-    for name in folders:
-        (work / name).mkdir(parents=True, exist_ok=True)
-    group = reader.group
-    names = ["rgb", "depth", "amodal_bits", "visib_bits"] + (["instance", "xyz"] if config.xyz else [])
-    arrays = {name: group[name] for name in names}
-    Ks, T_w2cs = group["K"][...], group["T_w2c"][...]
+    channels = [c for c in schema.BOP_CHANNELS if config.xyz or c.bop.content != "coded"]
+    for channel in channels:
+        (work / channel.bop.folder).mkdir(parents=True, exist_ok=True)
+    per_image = [c for c in channels if c.bop.per == "image"]
+    masks = [c for c in channels if c.bop.content == "mask"]
+    coded = [c for c in channels if c.bop.content == "coded"]
+    silhouette = next(c for c in masks if c.check == "mask")
+    visible = next(c for c in masks if c.check == "mask_visib")
     ext = config.rgb_format
     scene_camera, scene_gt, scene_gt_info = {}, {}, {}
     coco_images, coco_annotations, used = [], [], set()
     n_gt = 0
-    block: Dict[str, np.ndarray] = {}
-    for im_id in range(len(reader)):
-        if im_id % READ_BLOCK == 0:  # one zarr call per array for several frames: less overhead per chunk
-            block = {name: array[im_id:im_id + READ_BLOCK] for name, array in arrays.items()}
-        frame_arrays = {name: values[im_id % READ_BLOCK] for name, values in block.items()}
-        rgb = frame_arrays["rgb"]
-        height, width = rgb.shape[:2]
-        (work / rgb_name(im_id, ext)).write_bytes(encode_image(rgb, f".{ext}", jpeg_quality=config.jpeg_quality))
-        depth = frame_arrays["depth"]
-        (work / depth_name(im_id)).write_bytes(encode_image(depth, ".png"))
-        amodal, visib = frame_arrays["amodal_bits"], frame_arrays["visib_bits"]
-        if config.xyz:
-            instance, xyz = frame_arrays["instance"], frame_arrays["xyz"]
+    for im_id, stored in enumerate(reader.stored_frames()):
+        height, width = stored["instance"].shape
+        for channel in per_image:
+            (work / bop_file_name(channel, im_id, ext=ext)).write_bytes(_image_file(channel, stored[channel.name], config))
+        decoded = {c.name: stored[c.name] if c.from_store is None else c.from_store(stored[c.name], schema.FrameContext(
+            f"shard {shard_id} frame {im_id}", stored["instance"])) for c in coded}
         gts = frame_targets(reader.instance_gts(im_id))
         if len(gts) > MAX_INSTANCES:
             raise ValueError(f"shard {shard_id} frame {im_id}: {len(gts)} targets exceed {MAX_INSTANCES}")
@@ -487,23 +483,23 @@ def export_shard(root: Path, reader, config: BopExportConfig, *, dataset_name: s
             bop_id = bop_obj_id(g.obj_id, g.variant_id)
             used.add(bop_id)
             records.append(gt_record(bop_id, g.T_m2c))
-            full, seen = instance_masks(amodal, visib, g, depth)
-            (work / mask_name("mask", im_id, gt_id)).write_bytes(mask_png(full))
-            (work / mask_name("mask_visib", im_id, gt_id)).write_bytes(mask_png(seen))
-            x, y, w, h = g.bbox_visib
-            if config.xyz and w >= 0:
-                norm = normalisation[g.obj_id]
-                window = (slice(y, y + h + 1), slice(x, x + w + 1))
-                coded = encode_xyz(xyz[window], instance[window] == g.instance_id,
-                                   np.asarray(norm["min"], np.float64), np.asarray(norm["size"], np.float64))
-                (work / mask_name("xyz", im_id, gt_id)).write_bytes(encode_image(coded, ".png"))
+            planes = {c.name: gt_mask(stored[c.name], g) for c in masks}
+            for channel in masks:
+                (work / bop_file_name(channel, im_id, gt_id)).write_bytes(mask_png(planes[channel.name]))
+            if g.bbox_visib[2] >= 0:
+                window = gt_window(g)
+                context = gt_context(stored["instance"][window] == g.instance_id, normalisation, g.obj_id)
+                for channel in coded:
+                    values = channel.to_bop(decoded[channel.name][window], context)
+                    (work / bop_file_name(channel, im_id, gt_id)).write_bytes(encode_image(values, ".png"))
+            full, seen = planes[silhouette.name], planes[visible.name]
             if config.coco and seen.any() and full.any():
                 coco_annotations.append({"id": len(coco_annotations) + 1, "image_id": im_id, "category_id": bop_id,
                                          "iscrowd": 0, "area": int(seen.sum()), "bbox": coco_bbox(full),
                                          "segmentation": mask_rle(seen), "width": int(width), "height": int(height),
                                          "ignore": bool(g.visib_fract < VISIB_FRACT_IGNORE)})
         n_gt += len(gts)
-        scene_camera[im_id] = camera_record(Ks[im_id], T_w2cs[im_id])
+        scene_camera[im_id] = camera_record(stored["K"], stored["T_w2c"])
         scene_gt[im_id] = records
         scene_gt_info[im_id] = [gt_info_record(g) for g in gts]
     write_bop_json(work / "scene_camera.json", scene_camera)
@@ -641,8 +637,7 @@ def prepare_dataset(store, root: Path, config: BopExportConfig, plan: ExportPlan
                                       "run_config_hash": manifest["config_hash"], "options": config.identity()})
     if plan.todo and not (root / "camera.json").is_file():
         reader = ShardReader(store.location, plan.todo[0])
-        K = reader.group["K"][0]
-        write_camera(root, K, int(reader.group.attrs["width"]), int(reader.group.attrs["height"]))
+        write_camera(root, reader.stored(0)["K"], reader.width, reader.height)
     stored = {}
 
     def stored_object(obj_id: int):
@@ -850,53 +845,69 @@ class BopDataset:
         return K, T, float(cam.get("depth_scale", 1.0))
 
     def frame(self, index: int) -> Frame:
+        """Image ``index`` as a ``Frame``: each channel of ``schema.BOP_CHANNELS`` from its files
+        (zeros where the dataset has none), the instance map from the coded files' owned pixels
+        (else the visible masks, first gt first), K and T_w2c from scene_camera.json."""
         scene_id, im_id, scene = self._locate(index)
         folder = self.scene_path(scene_id)
-        rgb_path = find_rgb(folder, im_id)
-        if rgb_path is None:
-            raise FileNotFoundError(f"{folder / rgb_name(im_id, 'jpg')}: no rgb image (jpg or png) for image {im_id}")
-        rgb = read_image_file(rgb_path)
-        if rgb.ndim == 2:
-            rgb = np.repeat(rgb[..., None], 3, axis=2)
-        rgb = rgb[..., :3]
-        if rgb.dtype != np.uint8:
-            rgb = (rgb.astype(np.float64) * (255.0 / max(float(rgb.max()), 1.0))).astype(np.uint8)
-        height, width = rgb.shape[:2]
         K, T_w2c, depth_scale = self.camera(index)
-        depth_path = folder / depth_name(im_id)
-        if depth_path.is_file():
-            depth = (read_image_file(depth_path).astype(np.float64) * (depth_scale / 1000.0)).astype(np.float32)
-        else:
-            depth = np.zeros((height, width), np.float32)
+        fields = {}
+        for channel in schema.BOP_CHANNELS:
+            if channel.bop.per == "image":
+                fields[channel.field] = self._image(channel, folder, im_id, depth_scale)
+        height, width = next(v for v in fields.values() if v is not None).shape[:2]
+        fields = {k: np.zeros((height, width), np.float32) if v is None else v for k, v in fields.items()}
         gts = self.instances(index)
-        amodal = np.zeros((height, width), np.uint64)
-        visib = np.zeros((height, width), np.uint64)
         instance = np.zeros((height, width), np.uint16)
-        xyz = np.zeros((height, width, 3), np.float32)
-        owned = np.zeros((height, width), bool)
-        for gt_id, g in enumerate(gts):
-            full = read_image_file(folder / mask_name("mask", im_id, gt_id)) > 0
-            seen = read_image_file(folder / mask_name("mask_visib", im_id, gt_id)) > 0
-            set_bit_plane(amodal, g.instance_id, full)
-            set_bit_plane(visib, g.instance_id, seen)
-            xyz_path = folder / mask_name("xyz", im_id, gt_id)
-            norm = self.normalisation.get(g.obj_id)
-            x, y, w, h = g.bbox_visib
-            if xyz_path.is_file() and norm is not None and w >= 0:
-                coded = read_image_file(xyz_path)
-                window = (slice(y, y + h + 1), slice(x, x + w + 1))
-                if coded.shape[:2] != (h + 1, w + 1) or coded.ndim != 3:
-                    raise ValueError(f"{xyz_path}: shape {coded.shape}, expected ({h + 1}, {w + 1}, 3) (bbox_visib)")
-                values, has = decode_xyz(coded, np.asarray(norm["min"], np.float64), np.asarray(norm["size"], np.float64))
-                xyz[window][has] = values[has]
-                instance[window][has] = g.instance_id
-                owned[window] |= has
-        if not owned.any():  # no xyz maps say which surface is seen: the first gt whose visible mask holds it
+        for channel in schema.BOP_CHANNELS:
+            if channel.bop.content == "mask":
+                bits = fields[channel.field] = np.zeros((height, width), np.uint64)
+                for gt_id, g in enumerate(gts):
+                    set_bit_plane(bits, g.instance_id, read_image_file(folder / bop_file_name(channel, im_id, gt_id)) > 0)
+            elif channel.bop.content == "coded":
+                values = fields[channel.field] = np.zeros((height, width, channel.bop.channels), np.float32)
+                for gt_id, g in enumerate(gts):
+                    decoded = self._coded(channel, folder, im_id, gt_id, g)
+                    if decoded is not None:
+                        window = gt_window(g)
+                        values[window][decoded[1]] = decoded[0][decoded[1]]
+                        instance[window][decoded[1]] = g.instance_id
+        if not instance.any():  # no coded files say which surface is seen: the first gt whose visible mask holds it
+            visible = next(c for c in schema.BOP_CHANNELS if c.check == "mask_visib")
             for g in gts:
-                free = bit_plane(visib, g.instance_id) & (instance == 0)
-                instance[free] = g.instance_id
-        return Frame(rgb=rgb, depth=depth, instance=instance, xyz=xyz, amodal_bits=amodal, visib_bits=visib,
-                     K=K, T_w2c=T_w2c, instances=gts)
+                instance[bit_plane(fields[visible.field], g.instance_id) & (instance == 0)] = g.instance_id
+        return Frame(**fields, instance=instance, K=K, T_w2c=T_w2c, instances=gts)
+
+    def _image(self, channel: schema.Channel, folder: Path, im_id: int, depth_scale: float) -> np.ndarray:
+        """A per-image channel from its file: rgb as (H, W, 3) uint8, depth as float32 metres (zeros if absent)."""
+        if channel.bop.content == "rgb":
+            path = find_rgb(folder, im_id)
+            if path is None:
+                raise FileNotFoundError(f"{folder / rgb_name(im_id, 'jpg')}: no rgb image (jpg or png) for image {im_id}")
+            rgb = read_image_file(path)
+            if rgb.ndim == 2:
+                rgb = np.repeat(rgb[..., None], 3, axis=2)
+            rgb = rgb[..., :3]
+            if rgb.dtype != np.uint8:
+                rgb = (rgb.astype(np.float64) * (255.0 / max(float(rgb.max()), 1.0))).astype(np.uint8)
+            return rgb
+        path = folder / bop_file_name(channel, im_id)
+        if not path.is_file():
+            return None
+        return (read_image_file(path).astype(np.float64) * (depth_scale / 1000.0)).astype(np.float32)
+
+    def _coded(self, channel: schema.Channel, folder: Path, im_id: int, gt_id: int, gt: InstanceGT):
+        """(values (h, w, c), has (h, w)) of a gt's coded file over its bbox_visib, or None when the
+        dataset has no such file (or no normalisation for it)."""
+        path = folder / bop_file_name(channel, im_id, gt_id)
+        x, y, w, h = gt.bbox_visib
+        if w < 0 or not path.is_file():
+            return None
+        coded = read_image_file(path)
+        if coded.shape[:2] != (h + 1, w + 1) or coded.ndim != 3:
+            raise ValueError(f"{path}: shape {coded.shape}, expected ({h + 1}, {w + 1}, {channel.bop.channels}) "
+                             f"(bbox_visib)")
+        return channel.from_bop(coded, gt_context(None, self.normalisation, gt.obj_id))
 
     @property
     def objects(self) -> Dict[int, Any]:
@@ -1258,17 +1269,20 @@ class _Checker:
                       f"{sorted(set(camera) ^ set(gts), key=lambda k: (len(k), k))[:10]})")
         if infos is not None and set(infos) != set(gts):
             self.fail(where, folder / "scene_gt_info.json", "json", "image ids differ from scene_gt.json's")
-        expected = {"rgb": set(), "depth": set(), "mask": set(), "mask_visib": set(), "xyz": set()}
+        expected = {c.bop.folder: set() for c in schema.BOP_CHANNELS}
         im_ids = sorted(int(k) for k in gts if k.isdigit())
         for n, im_id in enumerate(im_ids):
             key = str(im_id)
             n_gt = len(gts[key]) if isinstance(gts[key], list) else 0
-            rgb = find_rgb(folder, im_id)
-            expected["rgb"].add(rgb.name if rgb else "")
-            expected["depth"].add(f"{im_id:06d}.png")
-            for gt_id in range(n_gt):
-                for sub in ("mask", "mask_visib", "xyz"):
-                    expected[sub].add(f"{im_id:06d}_{gt_id:06d}.png")
+            for channel in schema.BOP_CHANNELS:
+                names = expected[channel.bop.folder]
+                if channel.bop.content == "rgb":
+                    rgb = find_rgb(folder, im_id)
+                    names.add(rgb.name if rgb else "")
+                elif channel.bop.per == "image":
+                    names.add(Path(bop_file_name(channel, im_id)).name)
+                else:
+                    names.update(Path(bop_file_name(channel, im_id, gt_id)).name for gt_id in range(n_gt))
             if n % self.every == 0 and key in camera:
                 self.check_image(scene_id, im_id, folder, camera[key], gts[key],
                                  infos.get(key) if isinstance(infos, dict) else None)
@@ -1308,34 +1322,47 @@ class _Checker:
             self.fail(where, info_path, "json", f"{len(infos) if isinstance(infos, list) else 'no'} entries for "
                                                 f"{len(gts)} gts in scene_gt.json")
             infos = None
-        rgb_path = find_rgb(folder, im_id)
-        shape = None
-        if rgb_path is None:
-            self.fail(where, folder / rgb_name(im_id, "jpg"), "layout", "missing (no rgb/ jpg or png for this image)")
-        else:
-            rgb = self.image(where, rgb_path)
-            if rgb is not None:
-                shape = rgb.shape[:2]
-        depth_path = folder / depth_name(im_id)
-        depth = None
-        if not depth_path.is_file():
-            self.fail(where, depth_path, "layout", "missing")
-        else:
-            depth = self.image(where, depth_path)
-            if depth is not None:
-                if depth.dtype != np.uint16 or depth.ndim != 2:
-                    self.fail(where, depth_path, "depth", f"must be a single-channel uint16 PNG, got {depth.dtype} "
-                                                          f"with shape {depth.shape}")
-                    depth = None
-                elif shape is not None and depth.shape != shape:
-                    self.fail(where, depth_path, "depth", f"size {depth.shape[::-1]} differs from the rgb's {shape[::-1]}")
-                    depth = None
-                elif shape is None:
-                    shape = depth.shape
+        images, shape = {}, None
+        for channel in schema.BOP_CHANNELS:
+            if channel.bop.per == "image":
+                images[channel.check], shape = self.check_image_file(where, channel, folder, im_id, shape)
+        depth = images.get("depth")
         for gt_id, gt in enumerate(gts):
             self.report.n_gts += 1
             self.check_gt(scene_id, im_id, gt_id, folder, K, float(depth_scale), gt,
                           infos[gt_id] if infos is not None else None, depth, shape)
+
+    def check_image_file(self, where: str, channel: schema.Channel, folder: Path, im_id: int, shape):
+        """A per-image file of ``channel``: (its pixels or None, the image size known so far)."""
+        if channel.bop.content == "rgb":
+            path = find_rgb(folder, im_id)
+            if path is None:
+                self.fail(where, folder / rgb_name(im_id, "jpg"), "layout", "missing (no rgb/ jpg or png for this image)")
+                return None, shape
+        else:
+            path = folder / bop_file_name(channel, im_id)
+            if not path.is_file():
+                self.fail(where, path, "layout", "missing")
+                return None, shape
+        pixels = self.image(where, path)
+        if pixels is None:
+            return None, shape
+        return getattr(self, CHECKS[channel.check])(where, path, pixels, shape)
+
+    def image_pixels(self, where: str, path: Path, rgb: np.ndarray, shape):
+        """A colour image: readable (its size is the image's)."""
+        return rgb, rgb.shape[:2] if shape is None else shape
+
+    def depth_pixels(self, where: str, path: Path, depth: np.ndarray, shape):
+        """A depth image: single-channel uint16 of the image's size."""
+        if depth.dtype != np.uint16 or depth.ndim != 2:
+            self.fail(where, path, "depth", f"must be a single-channel uint16 PNG, got {depth.dtype} "
+                                            f"with shape {depth.shape}")
+            return None, shape
+        if shape is not None and depth.shape != shape:
+            self.fail(where, path, "depth", f"size {depth.shape[::-1]} differs from the rgb's {shape[::-1]}")
+            return None, shape
+        return depth, depth.shape if shape is None else shape
 
     def image(self, where: str, path: Path) -> Optional[np.ndarray]:
         try:
@@ -1374,13 +1401,18 @@ class _Checker:
             pose_ok = False
         if pose_ok and self.model_ids and gt["obj_id"] not in self.model_ids:
             self.fail(where, gt_path, "json", f"obj_id {gt['obj_id']} has no model in models_info.json")
-        full = self.load_mask(where, folder / mask_name("mask", im_id, gt_id), shape)
-        seen = self.load_mask(where, folder / mask_name("mask_visib", im_id, gt_id), shape)
+        planes = {c.check: self.load_mask(where, folder / bop_file_name(c, im_id, gt_id), shape)
+                  for c in schema.BOP_CHANNELS if c.bop.content == "mask"}
+        full, seen = planes["mask"], planes["mask_visib"]
         if shape is None and full is not None:
             shape = full.shape
         if info is not None:
             self.check_info(where, info_path, folder, im_id, gt_id, info, full, seen, depth, shape)
-        self.check_xyz(where, folder, im_id, gt_id, info, seen, shape)
+        coded = {}
+        for channel in schema.BOP_CHANNELS:
+            if channel.bop.content == "coded":
+                path = folder / bop_file_name(channel, im_id, gt_id)
+                coded[channel.name] = path, self.check_coded(where, channel, path, info, seen)
         if not (self.geometry and pose_ok and full is not None and seen is not None and gt["obj_id"] in self.models):
             return
         if seen.sum() < self.limits.min_pixels:
@@ -1411,7 +1443,11 @@ class _Checker:
                       f"the model of obj {gt['obj_id']} rendered at this pose differs from "
                       f"{mask_name('mask', im_id, gt_id)} beyond a 1-px band: {agree.extra} extra, {agree.missing} "
                       f"missing pixels of {agree.area} ({100 * agree.fraction:.1f}%)")
-        self.check_xyz_geometry(where, folder, im_id, gt_id, gt["obj_id"], info, K, R, t)
+        for channel in schema.BOP_CHANNELS:
+            path, values = coded.get(channel.name, (None, None))
+            if values is not None:
+                getattr(self, CHECKS[channel.check])(where, channel, path, values, gt["obj_id"], info["bbox_visib"],
+                                                     K, R, t)
         if depth is None:
             return
         result = bop_checks.depth_agreement(scene, K, R, t, seen, depth.astype(np.float64) * depth_scale)
@@ -1426,13 +1462,11 @@ class _Checker:
                       f"pixels of gt {gt_id} (limit {lim.depth_median_mm} mm); depth x depth_scale is "
                       f"{result.ratio:.3f} x the model's depth" + (f": wrong units? {hint}" if hint else ""))
 
-    def check_xyz_geometry(self, where, folder, im_id, gt_id, obj_id, info, K, R, t) -> None:
+    def xyz_geometry(self, where, channel, path, coded, obj_id, bbox_visib, K, R, t) -> None:
         """The decoded xyz map against the canonical coordinates the posed model (its own, possibly
         deformed mesh) shows at each pixel: median difference under ``xyz_median_mm``."""
-        path = folder / mask_name("xyz", im_id, gt_id)
         base = self.bases.get(obj_id)
-        if not path.is_file() or base is None or base not in self.normalisation or base not in self.meshes \
-                or info is None or not _ints(info.get("bbox_visib"), 4) or info["bbox_visib"][2] < 0:
+        if base is None or base not in self.normalisation or base not in self.meshes:
             return
         vertices, faces = self.meshes[obj_id]
         canonical, canonical_faces = self.meshes[base]
@@ -1440,18 +1474,13 @@ class _Checker:
             self.fail(where, self.root / MODELS_DIR / f"obj_{obj_id:06d}.ply", "model",
                       f"obj {obj_id} is a variant of {base} (variants.json) but its mesh has another topology")
             return
-        try:
-            coded = decode_image(path.read_bytes(), str(path))
-        except ValueError:
-            return
-        x, y, w, h = info["bbox_visib"]
-        if coded.shape[:2] != (h + 1, w + 1) or coded.ndim != 3:
-            return
         norm = self.normalisation[base]
-        values, has = decode_xyz(coded, np.asarray(norm["min"], np.float64), np.asarray(norm["size"], np.float64))
+        values, has = channel.from_bop(coded, schema.GtContext(None, np.asarray(norm["min"], np.float64),
+                                                               np.asarray(norm["size"], np.float64)))
         ys, xs = np.nonzero(has)
         if len(ys) < self.limits.min_pixels:
             return
+        x, y = bbox_visib[:2]
         expected = bop_checks.canonical_coordinates(self.models[obj_id][1], canonical, faces, K, R, t, ys + y, xs + x)
         hit = np.isfinite(expected).all(axis=1)
         if hit.sum() < self.limits.visib_hit_fraction * len(ys):
@@ -1515,29 +1544,43 @@ class _Checker:
         if stats.visib_outside:
             self.fail(where, folder / visib_file, "mask", f"{stats.visib_outside} visible pixels lie outside {mask_file}")
 
-    def check_xyz(self, where, folder, im_id, gt_id, info, seen, shape) -> None:
-        path = folder / mask_name("xyz", im_id, gt_id)
+    def check_coded(self, where, channel: schema.Channel, path: Path, info, seen) -> Optional[np.ndarray]:
+        """A gt's coded file (xyz/ ...), if there is one: 16-bit with the channel's channels, the size
+        of bbox_visib, no value outside mask_visib. Returns its values (None: absent or unusable)."""
         if not path.is_file():
-            return
+            return None
         coded = self.image(where, path)
         if coded is None:
-            return
-        if coded.dtype != np.uint16 or coded.ndim != 3 or coded.shape[2] != 3:
-            self.fail(where, path, "xyz", f"must be a 3-channel uint16 PNG, got {coded.dtype} with shape {coded.shape}")
-            return
+            return None
+        n = channel.bop.channels
+        if coded.dtype != np.uint16 or coded.ndim != 3 or coded.shape[2] != n:
+            self.fail(where, path, channel.check, f"must be a {n}-channel uint16 PNG, got {coded.dtype} with shape "
+                                                  f"{coded.shape}")
+            return None
         if info is None or not _ints(info.get("bbox_visib"), 4) or info["bbox_visib"][2] < 0:
-            self.fail(where, path, "xyz", "an xyz map needs the gt's bbox_visib (scene_gt_info.json)")
-            return
+            self.fail(where, path, channel.check, f"a {channel.bop.folder}/ map needs the gt's bbox_visib "
+                                                  f"(scene_gt_info.json)")
+            return None
         x, y, w, h = info["bbox_visib"]
         if coded.shape[:2] != (h + 1, w + 1):
-            self.fail(where, path, "xyz", f"size {coded.shape[1]}x{coded.shape[0]}, but bbox_visib {info['bbox_visib']} "
-                                          f"is {w + 1}x{h + 1}")
-            return
+            self.fail(where, path, channel.check, f"size {coded.shape[1]}x{coded.shape[0]}, but bbox_visib "
+                                                  f"{info['bbox_visib']} is {w + 1}x{h + 1}")
+            return None
         if seen is not None:
             stray = coded.any(axis=-1) & ~seen[y:y + h + 1, x:x + w + 1]
             if stray.any():
-                self.fail(where, path, "xyz", f"{int(stray.sum())} pixels hold coordinates outside "
-                                              f"{mask_name('mask_visib', im_id, gt_id)}")
+                self.fail(where, path, channel.check, f"{int(stray.sum())} pixels hold values outside the gt's "
+                                                      f"mask_visib")
+                return None
+        return coded
+
+
+# What the checker runs for each channel's ``check`` key (schema.FRAME_CHANNELS): per-image files
+# -> a method (where, path, pixels, shape) -> (pixels or None, shape); masks are loaded as 0/255
+# masks and checked against gt_info and the model's silhouette; coded files -> a method (where,
+# channel, path, coded, obj_id, bbox_visib, K, R, t) comparing them with the posed model.
+CHECKS = {"image": "image_pixels", "depth": "depth_pixels", "mask": "load_mask", "mask_visib": "load_mask",
+          "xyz": "xyz_geometry"}
 
 
 def _union(a, b):

@@ -5,17 +5,23 @@ Readers check ``FORMAT_VERSION``; bump it on any change that old readers would m
 Run directory::
 
     run.json                          resolved config, its hash, seed, shard plan, versions
-    driver.lock                       the driver holding the run (host, pid, heartbeat)
+    driver/<epoch:08d>.json            driver locks, one per driver session; the highest epoch holds the run
+                                       (host, pid, heartbeat, released), created exclusively
     objects/<obj_id:06d>.zarr          canonical model + variants (n_variants, V, 3) of one object
     objects/<obj_id:06d>.commit.json   canonical model written (last)
     objects/<obj_id:06d>.variants/<chunk:04d>.json   a chunk of variants written, with their stats
-    shards/<shard:06d>.zarr            frames of one shard (one frame per chunk)
-    shards/<shard:06d>.commit.json     commit record (frame count, checksums, seed, timings), written last
+    shards/<shard:06d>.zarr            frames of one shard (one frame per chunk), runs made before attempts
+    attempts/<shard:06d>-<attempt>.zarr   frames of one attempt at a shard; the commit record names the one
+                                       that became the shard (others are orphans, never read)
+    shards/<shard:06d>.commit.json     commit record (frame count, checksums, seed, timings, attempt), written
+                                       last and exclusively: one attempt per shard commits
+    shards.index.json                  the driver's digest of commit records (shard -> frames, bytes, seconds)
     shards/<shard:06d>.failed.json     failure record (error, traceback) of the latest attempt
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable, Mapping, Optional
 
 import numpy as np
 from numcodecs import blosc
@@ -26,7 +32,12 @@ DEPTH_SCALE_MM = 0.1  # stored depth * 0.1 = millimetres (BOP PBR's depth_scale)
 MAX_DEPTH_M = 65535 * DEPTH_SCALE_MM / 1000.0
 
 RUN_JSON = "run.json"
-LOCK = "driver.lock"
+LOCKS = "driver"
+SHARD_INDEX = "shards.index.json"
+
+
+def driver_lock(epoch: int) -> str:
+    return f"{LOCKS}/{epoch:08d}.json"
 
 
 def object_group(obj_id: int) -> str:
@@ -41,8 +52,9 @@ def variant_chunk_commit(obj_id: int, chunk: int) -> str:
     return f"objects/{obj_id:06d}.variants/{chunk:04d}.json"
 
 
-def shard_group(shard_id: int) -> str:
-    return f"shards/{shard_id:06d}.zarr"
+def shard_group(shard_id: int, attempt: str | None = None) -> str:
+    """The zarr group of ``attempt`` at a shard (None: the single group of a run made before attempts)."""
+    return f"shards/{shard_id:06d}.zarr" if attempt is None else f"attempts/{shard_id:06d}-{attempt}.zarr"
 
 
 def shard_commit(shard_id: int) -> str:
@@ -85,18 +97,140 @@ class ArraySpec:
         return tuple(height if s == "H" else width if s == "W" else s for s in self.shape)
 
 
-FRAME_ARRAYS = {
-    "rgb": ArraySpec("uint8", ("H", "W", 3), "sRGB 0..255", True),
-    "depth": ArraySpec("uint16", ("H", "W"), "z-depth in 0.1 mm (x DEPTH_SCALE_MM = mm), 0 = no surface", True),
-    "instance": ArraySpec("uint16", ("H", "W"), "0 = background, k = instance k of the scene", True),
-    "xyz": ArraySpec("float32", ("H", "W", 3), "canonical-model coordinates of the surface seen, metres; 0 off objects", True),
-    "amodal_bits": ArraySpec("uint64", ("H", "W"), "bit k-1: instance k's full silhouette (cropped to the image)", True),
-    "visib_bits": ArraySpec("uint64", ("H", "W"), "bit k-1: instance k's visible pixels (BOP depth test)", True),
-    "K": ArraySpec("float64", (3, 3), "camera matrix, pixels", False),
-    "T_w2c": ArraySpec("float64", (4, 4), "world -> camera (OpenCV axes), metres", False),
-    "scene_index": ArraySpec("int32", (), "scene of the shard this frame belongs to", False),
-    "view_index": ArraySpec("int32", (), "view within its scene", False),
-}
+@dataclass(frozen=True)
+class BopFiles:
+    """Where a channel goes in a BOP scene folder.
+
+    per : ``image`` (``folder/{im:06d}.png``, the whole image) or ``gt`` (``folder/{im:06d}_{gt:06d}.png``,
+        one file per gt, the gt's pixels only).
+    content : what the file holds: ``rgb`` (8-bit colour, jpg or png as the export says), ``depth``
+        (16-bit gray, the stored values), ``mask`` (8-bit 0/255 bit plane of the gt, image size),
+        ``coded`` (16-bit, ``channels`` channels, the gt's ``bbox_visib`` crop, values by the
+        channel's kernel on the pixels the gt owns, 0 = no value).
+    """
+
+    folder: str
+    per: str
+    content: str
+    channels: int = 1
+
+
+@dataclass(frozen=True)
+class FrameContext:
+    """What a channel's store kernels may use besides its own array.
+
+    where : 'shard 3 frame 5', for error messages.  instance : (H, W) uint16 instance map of the
+    frame.  instances : its ``InstanceGT`` list.  normalisation : base obj_id -> (min (3,), size (3,))
+    mm of the canonical model's bbox (the BOP export's ``models/xyz_normalisation.json``).
+    """
+
+    where: str
+    instance: Optional[np.ndarray] = None
+    instances: tuple = ()
+    normalisation: Optional[Mapping[int, tuple]] = None
+
+
+@dataclass(frozen=True)
+class GtContext:
+    """What a ``coded`` BOP file's kernels know of its gt: ``owner`` (h, w) bool, the crop's pixels
+    the gt owns; ``norm_min``, ``norm_size`` (3,) mm, its base object's xyz normalisation (or None)."""
+
+    owner: np.ndarray
+    norm_min: Optional[np.ndarray] = None
+    norm_size: Optional[np.ndarray] = None
+
+
+@dataclass(frozen=True)
+class Channel:
+    """One array a frame carries, declared once: the shard writer and reader, the BOP export,
+    the BOP reader and the checker iterate over ``FRAME_CHANNELS``.
+
+    field : the ``factory.frame.Frame`` attribute it holds (None: a keyword of ``ShardWriter.add``).
+    spec : dtype, per-frame shape, unit and chunking at rest.
+    bop : its files in a BOP scene folder (None: not exported as files; the camera goes to
+        scene_camera.json, the frame's scene and view to export_record.json).
+    check : the check ``storage.bop`` runs on its files (a key of its checks; "" = none).
+    to_store(value, FrameContext) / from_store(stored, FrameContext) : the frame's value -> the
+        stored array, and back (None: stored as is).
+    to_bop(values, GtContext) / from_bop(coded, GtContext) : for ``coded`` files, decoded values
+        (h, w, c) of the gt's crop -> the 16-bit file values, and back to (values, has-value mask),
+        or None when the context lacks what decoding needs (an xyz map without normalisation).
+    """
+
+    name: str
+    field: Optional[str]
+    spec: ArraySpec
+    bop: Optional[BopFiles] = None
+    check: str = ""
+    to_store: Optional[Callable] = None
+    from_store: Optional[Callable] = None
+    to_bop: Optional[Callable] = None
+    from_bop: Optional[Callable] = None
+
+
+def depth_to_stored(depth_m: np.ndarray, source: str) -> np.ndarray:
+    """float z-depth in metres -> uint16 in 0.1 mm; refuses depths the format cannot hold."""
+    if depth_m.size and float(depth_m.max()) > MAX_DEPTH_M:
+        raise ValueError(f"{source}: depth {float(depth_m.max()):.3f} m exceeds the {MAX_DEPTH_M} m the uint16 "
+                         f"0.1 mm format holds; shrink the camera radius or the floor")
+    return np.round(depth_m * (1000.0 / DEPTH_SCALE_MM)).astype(np.uint16)
+
+
+def depth_from_stored(stored: np.ndarray) -> np.ndarray:
+    return stored.astype(np.float32) * np.float32(DEPTH_SCALE_MM / 1000.0)
+
+
+XYZ_LEVELS = 65534  # coded value = 1 + round(XYZ_LEVELS * normalised), 0 = no value
+
+
+def encode_xyz(xyz_m: np.ndarray, owner: np.ndarray, lo_mm: np.ndarray, size_mm: np.ndarray) -> np.ndarray:
+    """(h, w, 3) uint16 xyz file values: canonical coordinates ``xyz_m`` (metres) normalised by the
+    base object's bbox (``lo_mm``, ``size_mm``) where ``owner``, else 0."""
+    scale = XYZ_LEVELS * 1000.0 / np.maximum(np.asarray(size_mm, np.float64), 1e-9)
+    offset = 1.0 - np.asarray(lo_mm, np.float64) * scale / 1000.0
+    out = np.zeros(owner.shape + (3,), np.uint16)
+    values = xyz_m[owner].astype(np.float64) * scale + offset
+    out[owner] = np.clip(np.rint(values), 1, XYZ_LEVELS + 1)
+    return out
+
+
+def decode_xyz(coded: np.ndarray, lo_mm: np.ndarray, size_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse of ``encode_xyz``: ((h, w, 3) float32 metres, (h, w) bool where a value is stored)."""
+    has = coded.any(axis=-1)
+    xyz = (lo_mm + size_mm * (coded.astype(np.float64) - 1.0) / XYZ_LEVELS) / 1000.0
+    return np.where(has[..., None], xyz, 0.0).astype(np.float32), has
+
+
+
+
+FRAME_CHANNELS = (
+    Channel("rgb", "rgb", ArraySpec("uint8", ("H", "W", 3), "sRGB 0..255", True),
+            BopFiles("rgb", "image", "rgb", 3), check="image"),
+    Channel("depth", "depth", ArraySpec("uint16", ("H", "W"), "z-depth in 0.1 mm (x DEPTH_SCALE_MM = mm), 0 = no surface",
+                                        True),
+            BopFiles("depth", "image", "depth"), check="depth", to_store=lambda depth, context: depth_to_stored(depth, context.where),
+            from_store=lambda stored, context: depth_from_stored(stored)),
+    Channel("instance", "instance", ArraySpec("uint16", ("H", "W"), "0 = background, k = instance k of the scene", True)),
+    Channel("xyz", "xyz", ArraySpec("float32", ("H", "W", 3),
+                                    "canonical-model coordinates of the surface seen, metres; 0 off objects", True),
+            BopFiles("xyz", "gt", "coded", 3), check="xyz",
+            to_bop=lambda values, gt: encode_xyz(values, gt.owner, gt.norm_min, gt.norm_size),
+            from_bop=lambda coded, gt: None if gt.norm_min is None else decode_xyz(coded, gt.norm_min, gt.norm_size)),
+    Channel("amodal_bits", "amodal_bits", ArraySpec("uint64", ("H", "W"),
+                                                    "bit k-1: instance k's full silhouette (cropped to the image)", True),
+            BopFiles("mask", "gt", "mask"), check="mask"),
+    Channel("visib_bits", "visib_bits", ArraySpec("uint64", ("H", "W"),
+                                                  "bit k-1: instance k's visible pixels (BOP depth test)", True),
+            BopFiles("mask_visib", "gt", "mask"), check="mask_visib"),
+    Channel("K", "K", ArraySpec("float64", (3, 3), "camera matrix, pixels", False)),
+    Channel("T_w2c", "T_w2c", ArraySpec("float64", (4, 4), "world -> camera (OpenCV axes), metres", False)),
+    Channel("scene_index", None, ArraySpec("int32", (), "scene of the shard this frame belongs to", False)),
+    Channel("view_index", None, ArraySpec("int32", (), "view within its scene", False)),
+)
+CHANNELS = {channel.name: channel for channel in FRAME_CHANNELS}
+FRAME_ARRAYS = {channel.name: channel.spec for channel in FRAME_CHANNELS}
+IMAGE_CHANNELS = tuple(c for c in FRAME_CHANNELS if c.spec.per_frame_chunk)
+BOP_CHANNELS = tuple(c for c in FRAME_CHANNELS if c.bop is not None)
 
 INSTANCE_ARRAYS = {
     "frame": ArraySpec("int32", (), "frame index within the shard", False),
@@ -113,14 +247,3 @@ INSTANCE_ARRAYS = {
     "visib_fract": ArraySpec("float64", (), "px_count_visib / px_count_all", False),
 }
 
-
-def depth_to_stored(depth_m: np.ndarray, source: str) -> np.ndarray:
-    """float z-depth in metres -> uint16 in 0.1 mm; refuses depths the format cannot hold."""
-    if depth_m.size and float(depth_m.max()) > MAX_DEPTH_M:
-        raise ValueError(f"{source}: depth {float(depth_m.max()):.3f} m exceeds the {MAX_DEPTH_M} m the uint16 "
-                         f"0.1 mm format holds; shrink the camera radius or the floor")
-    return np.round(depth_m * (1000.0 / DEPTH_SCALE_MM)).astype(np.uint16)
-
-
-def depth_from_stored(stored: np.ndarray) -> np.ndarray:
-    return stored.astype(np.float32) * np.float32(DEPTH_SCALE_MM / 1000.0)

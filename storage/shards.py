@@ -42,62 +42,69 @@ def array_checksum(values: np.ndarray) -> str:
     return checksum.hexdigest()
 
 
+READ_BLOCK = 8  # frames per zarr call for sequential readers
+
+
 class ShardWriter:
-    """Writes one shard; anything already at its path (an earlier, uncommitted attempt) is removed."""
+    """Writes one attempt at a shard under its own prefix (``schema.shard_group(shard_id, attempt)``);
+    its commit record is created exclusively, so one attempt becomes the shard and a late orphan
+    can neither interleave chunks with it nor replace it. Without ``attempt`` (runs made before
+    attempts) anything at the shard's single path is removed first."""
 
     def __init__(self, location: Location, shard_id: int, n_frames: int, height: int, width: int,
                  attrs: dict[str, Any] | None = None, codec: str = schema.DEFAULT_CODEC,
-                 clevel: int = schema.DEFAULT_CLEVEL):
+                 clevel: int = schema.DEFAULT_CLEVEL, attempt: str | None = None):
         self.location, self.shard_id, self.n_frames = location, shard_id, n_frames
         self.height, self.width, self.codec, self.clevel = height, width, codec, clevel
-        self.path = schema.shard_group(shard_id)
-        location.remove(schema.shard_commit(shard_id))
-        location.remove(self.path)
+        self.attempt = attempt
+        self.path = schema.shard_group(shard_id, attempt)
+        if attempt is None:
+            location.remove(schema.shard_commit(shard_id))
+            location.remove(self.path)
         self.group = zarr.open_group(location.zarr_store(self.path), mode="w")
         self.group.attrs.update({"format_version": schema.FORMAT_VERSION, "shard_id": shard_id,
                                  "n_frames": n_frames, "height": height, "width": width,
                                  "depth_scale_mm": schema.DEPTH_SCALE_MM, **(attrs or {})})
         self.images = {}
         self.hashers = {}
-        for name, spec in schema.FRAME_ARRAYS.items():
-            if spec.per_frame_chunk:
-                shape = spec.frame_shape(height, width)
-                self.images[name] = self.group.create_array(
-                    name, shape=(n_frames, *shape), chunks=(1, *shape), dtype=spec.dtype,
-                    compressors=schema.compressor(codec, clevel), fill_value=0, config=schema.WRITE_CONFIG,
-                    attributes={"unit": spec.unit})
-                self.hashers[name] = Checksum()
-        self.small: dict[str, list] = {name: [] for name, spec in schema.FRAME_ARRAYS.items() if not spec.per_frame_chunk}
+        for channel in schema.IMAGE_CHANNELS:
+            shape = channel.spec.frame_shape(height, width)
+            self.images[channel.name] = self.group.create_array(
+                channel.name, shape=(n_frames, *shape), chunks=(1, *shape), dtype=channel.spec.dtype,
+                compressors=schema.compressor(codec, clevel), fill_value=0, config=schema.WRITE_CONFIG,
+                attributes={"unit": channel.spec.unit})
+            self.hashers[channel.name] = Checksum()
+        self.small: dict[str, list] = {c.name: [] for c in schema.FRAME_CHANNELS if not c.spec.per_frame_chunk}
         self.rows: dict[str, list] = {name: [] for name in schema.INSTANCE_ARRAYS}
         self.count = 0
         self.write_seconds = 0.0
 
-    def add(self, frame: Frame, *, scene_index: int, view_index: int) -> None:
+    def add(self, frame: Frame, **keywords) -> None:
+        """Append ``frame``; ``keywords`` give the channels that are not Frame fields (scene_index, view_index)."""
         if self.count >= self.n_frames:
             raise ValueError(f"shard {self.shard_id}: more than the planned {self.n_frames} frames")
         if frame.shape != (self.height, self.width):
             raise ValueError(f"shard {self.shard_id}: frame of shape {frame.shape}, planned {(self.height, self.width)}")
+        missing = [c.name for c in schema.FRAME_CHANNELS if c.field is None and c.name not in keywords]
+        if missing:
+            raise TypeError(f"ShardWriter.add needs the keyword(s) {missing} (channels that are not Frame fields)")
         start = time.perf_counter()
-        values = {
-            "rgb": frame.rgb, "depth": schema.depth_to_stored(frame.depth, f"shard {self.shard_id} frame {self.count}"),
-            "instance": frame.instance, "xyz": frame.xyz,
-            "amodal_bits": frame.amodal_bits, "visib_bits": frame.visib_bits,
-        }
-        for name, array in self.images.items():
-            data = np.ascontiguousarray(values[name], dtype=array.dtype)
-            array[self.count] = data
-            self.hashers[name].update(data)
-        self.small["K"].append(frame.K)
-        self.small["T_w2c"].append(frame.T_w2c)
-        self.small["scene_index"].append(scene_index)
-        self.small["view_index"].append(view_index)
+        context = schema.FrameContext(f"shard {self.shard_id} frame {self.count}", frame.instance,
+                                      tuple(frame.instances))
+        for channel in schema.FRAME_CHANNELS:
+            value = keywords[channel.name] if channel.field is None else getattr(frame, channel.field)
+            if channel.to_store is not None:
+                value = channel.to_store(value, context)
+            if channel.spec.per_frame_chunk:
+                array = self.images[channel.name]
+                data = np.ascontiguousarray(value, dtype=array.dtype)
+                array[self.count] = data
+                self.hashers[channel.name].update(data)
+            else:
+                self.small[channel.name].append(value)
         for gt in frame.instances:
-            row = {"frame": self.count, "instance_id": gt.instance_id, "obj_id": gt.obj_id, "variant_id": gt.variant_id,
-                   "is_target": gt.is_target, "T_m2c": gt.T_m2c, "bbox_obj": gt.bbox_obj, "bbox_visib": gt.bbox_visib,
-                   "px_count_all": gt.px_count_all, "px_count_valid": gt.px_count_valid,
-                   "px_count_visib": gt.px_count_visib, "visib_fract": gt.visib_fract}
-            for name, value in row.items():
-                self.rows[name].append(value)
+            for name, values in self.rows.items():
+                values.append(self.count if name == "frame" else getattr(gt, name))
         self.count += 1
         self.write_seconds += time.perf_counter() - start
 
@@ -107,7 +114,7 @@ class ShardWriter:
             raise ValueError(f"shard {self.shard_id}: {self.count} frames written, {self.n_frames} planned")
         start = time.perf_counter()
         checksums = {name: hasher.hexdigest() for name, hasher in self.hashers.items()}
-        tables = [(name, spec, self.small[name]) for name, spec in schema.FRAME_ARRAYS.items() if not spec.per_frame_chunk]
+        tables = [(name, schema.FRAME_ARRAYS[name], values) for name, values in self.small.items()]
         tables += [(f"instances/{name}", spec, self.rows[name]) for name, spec in schema.INSTANCE_ARRAYS.items()]
         for name, spec, values in tables:
             data = np.asarray(values, dtype=spec.dtype).reshape(len(values), *spec.shape)
@@ -120,9 +127,16 @@ class ShardWriter:
         self.write_seconds += time.perf_counter() - start
         record = {"shard_id": self.shard_id, "format_version": schema.FORMAT_VERSION, "n_frames": self.count,
                   "n_instances": len(self.rows["frame"]), "checksums": checksums, "seed": seed,
+                  "bytes": self.location.size_of(self.path),
                   "timings": {**(timings or {}), "write": self.write_seconds}, **(extra or {})}
         self.location.remove(schema.shard_failure(self.shard_id))
-        self.location.write_json(schema.shard_commit(self.shard_id), record)
+        if self.attempt is None:
+            self.location.write_json(schema.shard_commit(self.shard_id), record)
+            return record
+        record["attempt"] = self.attempt
+        if not self.location.create_json(schema.shard_commit(self.shard_id), record):
+            raise FileExistsError(f"{self.location.url_of(schema.shard_commit(self.shard_id))}: shard {self.shard_id} "
+                                  f"was committed by another attempt")
         return record
 
 
@@ -134,14 +148,16 @@ class ShardReader:
         if not location.exists(commit):
             raise FileNotFoundError(f"{location.url_of(schema.shard_group(shard_id))}: shard {shard_id} is not committed")
         self.record = location.read_json(commit)
-        self.group = zarr.open_group(location.zarr_store(schema.shard_group(shard_id), read_only=True), mode="r")
+        path = schema.shard_group(shard_id, self.record.get("attempt"))
+        self.group = zarr.open_group(location.zarr_store(path, read_only=True), mode="r")
         version = self.group.attrs.get("format_version")
         if version != schema.FORMAT_VERSION:
-            raise ValueError(f"{location.url_of(schema.shard_group(shard_id))}: format version {version}, "
+            raise ValueError(f"{location.url_of(path)}: format version {version}, "
                              f"this reader reads {schema.FORMAT_VERSION}")
         self.shard_id = shard_id
         self.n_frames = int(self.record["n_frames"])
-        self._small = {name: self.group[name][...] for name, spec in schema.FRAME_ARRAYS.items() if not spec.per_frame_chunk}
+        self.height, self.width = int(self.group.attrs["height"]), int(self.group.attrs["width"])
+        self._small = {c.name: self.group[c.name][...] for c in schema.FRAME_CHANNELS if not c.spec.per_frame_chunk}
         self.instances = {name: self.group[f"instances/{name}"][...] for name in schema.INSTANCE_ARRAYS}
         self._rows_of_frame = np.searchsorted(self.instances["frame"], np.arange(self.n_frames + 1))
 
@@ -160,35 +176,48 @@ class ShardReader:
 
     def instance_gts(self, index: int) -> list[InstanceGT]:
         lo, hi = self._rows_of_frame[index], self._rows_of_frame[index + 1]
-        t = self.instances
-        return [InstanceGT(instance_id=int(t["instance_id"][r]), obj_id=int(t["obj_id"][r]),
-                           variant_id=int(t["variant_id"][r]), is_target=bool(t["is_target"][r]),
-                           T_m2c=t["T_m2c"][r].copy(), bbox_obj=tuple(int(x) for x in t["bbox_obj"][r]),
-                           bbox_visib=tuple(int(x) for x in t["bbox_visib"][r]),
-                           px_count_all=int(t["px_count_all"][r]), px_count_valid=int(t["px_count_valid"][r]),
-                           px_count_visib=int(t["px_count_visib"][r]), visib_fract=float(t["visib_fract"][r]))
-                for r in range(lo, hi)]
+        names = [name for name in schema.INSTANCE_ARRAYS if name != "frame"]
+        return [InstanceGT(**{name: _row_value(self.instances[name][r]) for name in names}) for r in range(lo, hi)]
 
-    def frame(self, index: int) -> Frame:
+    def stored(self, index: int) -> dict[str, np.ndarray]:
+        """Frame ``index``'s channels as at rest (``schema.FRAME_CHANNELS``; depth in 0.1 mm)."""
         if not 0 <= index < self.n_frames:
             raise IndexError(f"shard {self.shard_id} has {self.n_frames} frames, asked for {index}")
-        g = self.group
-        return Frame(rgb=g["rgb"][index], depth=schema.depth_from_stored(g["depth"][index]),
-                     instance=g["instance"][index], xyz=g["xyz"][index], amodal_bits=g["amodal_bits"][index],
-                     visib_bits=g["visib_bits"][index], K=self._small["K"][index].copy(),
-                     T_w2c=self._small["T_w2c"][index].copy(), instances=self.instance_gts(index))
+        out = {c.name: self.group[c.name][index] for c in schema.IMAGE_CHANNELS}
+        out.update((name, values[index].copy()) for name, values in self._small.items())
+        return out
+
+    def stored_frames(self, block: int = READ_BLOCK) -> Iterator[dict[str, np.ndarray]]:
+        """Every frame's channels as at rest, in order; image arrays are read ``block`` frames per
+        zarr call (a sequential reader such as the export pays the per-call overhead once a block)."""
+        for start in range(0, self.n_frames, block):
+            images = {c.name: self.group[c.name][start:start + block] for c in schema.IMAGE_CHANNELS}
+            for index in range(start, min(start + block, self.n_frames)):
+                out = {name: values[index - start] for name, values in images.items()}
+                out.update((name, values[index].copy()) for name, values in self._small.items())
+                yield out
+
+    def decode(self, stored: dict[str, np.ndarray], index: int) -> Frame:
+        """The ``Frame`` of frame ``index`` from its stored channels (``stored``)."""
+        gts = self.instance_gts(index)
+        context = schema.FrameContext(f"shard {self.shard_id} frame {index}", stored["instance"], tuple(gts))
+        fields = {c.field: stored[c.name] if c.from_store is None else c.from_store(stored[c.name], context)
+                  for c in schema.FRAME_CHANNELS if c.field is not None}
+        return Frame(**fields, instances=gts)
+
+    def frame(self, index: int) -> Frame:
+        return self.decode(self.stored(index), index)
 
     def frames(self) -> Iterator[Frame]:
-        for index in range(self.n_frames):
-            yield self.frame(index)
+        for index, stored in enumerate(self.stored_frames()):
+            yield self.decode(stored, index)
 
     def checksums(self) -> dict[str, str]:
         """Recompute every array's checksum from the stored data (to verify the record)."""
         out = {}
         for name in self.record["checksums"]:
             array = self.group[name]
-            if array.shape and array.shape[0] > 0 and schema.FRAME_ARRAYS.get(name, None) is not None \
-                    and schema.FRAME_ARRAYS[name].per_frame_chunk:
+            if name in schema.CHANNELS and schema.CHANNELS[name].spec.per_frame_chunk:
                 hasher = Checksum()
                 for index in range(array.shape[0]):
                     hasher.update(np.ascontiguousarray(array[index]))
@@ -196,6 +225,15 @@ class ShardReader:
             else:
                 out[name] = array_checksum(array[...])
         return out
+
+
+def _row_value(value: np.ndarray):
+    """A cell of the instance table as ``InstanceGT`` holds it (Python scalars, int tuples, arrays)."""
+    if value.ndim == 0:
+        return value.item()
+    if value.dtype.kind == "i" and value.ndim == 1:
+        return tuple(int(v) for v in value)
+    return value.copy()
 
 
 class RunFrames:

@@ -1,0 +1,121 @@
+"""The frame-channel table: every channel reaches the writer, the reader, the export, the BOP
+reader and the checker (adding one to ``schema.FRAME_CHANNELS`` without its kernels fails here)."""
+import dataclasses
+
+import numpy as np
+import pytest
+import zarr
+
+from storage import bop, schema
+from storage.images import decode_image, encode_image
+from storage.location import Location
+from storage.runstore import RunStore
+from storage.shards import ShardReader
+from tests.storage.bop_run import build_run
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory, household):
+    return build_run(tmp_path_factory.mktemp("run"), household, committed=(0,))
+
+
+@pytest.fixture(scope="module")
+def exported(run, tmp_path_factory):
+    root = tmp_path_factory.mktemp("bop") / "ds"
+    config = bop.BopExportConfig(rgb_format="png")
+    store = RunStore(run.url)
+    plan = bop.plan_export(store, root, config)
+    bop.prepare_dataset(store, root, config, plan)
+    bop.export_shard_from(run.url, root, 0, config, dataset_name="t", date="")
+    return root
+
+
+def close(channel, back, value):
+    """Decoded ``back`` equals the frame's ``value`` up to the channel's stored resolution."""
+    if channel.name == "depth":
+        return np.abs(back - value).max() <= 0.5 * schema.DEPTH_SCALE_MM / 1000.0 + 1e-7
+    return np.array_equal(back, value)
+
+
+def test_table_is_consistent():
+    names = [c.name for c in schema.FRAME_CHANNELS]
+    assert len(set(names)) == len(names) and set(schema.CHANNELS) == set(names)
+    frame_fields = {f.name for f in dataclasses.fields(schema_frame())}
+    for channel in schema.FRAME_CHANNELS:
+        assert channel.field is None or channel.field in frame_fields, channel.name
+        assert np.dtype(channel.spec.dtype) and channel.spec.unit, channel.name
+        if channel.bop is not None:
+            assert channel.bop.per in ("image", "gt") and channel.bop.content in ("rgb", "depth", "mask", "coded")
+            assert channel.check in bop.CHECKS, f"{channel.name}: the checker has no check '{channel.check}'"
+            assert callable(getattr(bop._Checker, bop.CHECKS[channel.check]))
+        if channel.bop is not None and channel.bop.content == "coded":
+            assert channel.to_bop is not None and channel.from_bop is not None, channel.name
+    assert len({c.bop.folder for c in schema.BOP_CHANNELS}) == len(schema.BOP_CHANNELS)
+
+
+def schema_frame():
+    from factory.frame import Frame
+    return Frame
+
+
+def test_every_channel_is_written_checksummed_and_read_back(run):
+    location = Location(run.url)
+    reader = ShardReader(location, 0)
+    group = zarr.open_group(location.path(schema.shard_group(0)), mode="r")
+    for channel in schema.FRAME_CHANNELS:
+        array = group[channel.name]
+        assert array.dtype == np.dtype(channel.spec.dtype) and array.shape[0] == len(reader), channel.name
+        assert channel.name in reader.record["checksums"], channel.name
+    assert reader.checksums() == reader.record["checksums"]
+    for index, frame in enumerate(run.frames[0]):
+        back = reader.frame(index)
+        for channel in schema.FRAME_CHANNELS:
+            if channel.field is not None:
+                assert close(channel, getattr(back, channel.field), getattr(frame, channel.field)), channel.name
+            else:
+                assert channel.name in reader.stored(index)
+
+
+def test_every_bop_channel_is_exported_and_read_back(run, exported):
+    scene = exported / "train_pbr" / "000000"
+    data = bop.open_bop(exported)
+    reader = ShardReader(Location(run.url), 0)
+    for channel in schema.BOP_CHANNELS:
+        assert (scene / channel.bop.folder).is_dir(), channel.name
+    for index in range(len(data)):
+        stored, back = reader.frame(index), data.frame(index)
+        targets = bop.frame_targets(stored.instances)
+        for channel in schema.BOP_CHANNELS:
+            n_files = len(list((scene / channel.bop.folder).glob(f"{index:06d}*")))
+            assert n_files == (1 if channel.bop.per == "image" else len(targets)) or channel.bop.content == "coded"
+            value, read = getattr(stored, channel.field), getattr(back, channel.field)
+            if channel.bop.content == "mask":
+                for b, s in zip(back.instances, targets):
+                    assert np.array_equal(bop.bit_plane(read, b.instance_id), bop.bit_plane(value, s.instance_id))
+            elif channel.bop.content == "coded":
+                for b, s in zip(back.instances, targets):
+                    owned = stored.instance == s.instance_id
+                    assert np.array_equal(back.instance == b.instance_id, owned), channel.name
+                    assert np.abs(read[owned] - value[owned]).max() < 1e-4 and owned.any(), channel.name
+            else:
+                assert close(channel, read, value), channel.name
+
+
+@pytest.mark.parametrize("channel", schema.BOP_CHANNELS, ids=lambda c: c.name)
+def test_the_checker_verifies_every_bop_channel(exported, tmp_path, channel):
+    """A file of the channel replaced by one of the wrong size is a violation of its image (naming the
+    file itself, or for the rgb, whose size is the image's, the files that disagree with it)."""
+    import shutil
+
+    root = tmp_path / "ds"
+    shutil.copytree(exported, root)
+    scene = root / "train_pbr" / "000000"
+    path = sorted((scene / channel.bop.folder).iterdir())[1]
+    pixels = decode_image(path.read_bytes(), str(path))
+    path.write_bytes(encode_image(np.ascontiguousarray(pixels[:-2, :-3]), path.suffix))
+    report = bop.check_bop(root)
+    rel = str(path.relative_to(root))
+    image = f"scene 000000 image {path.name[:6]}"
+    assert report.violations and all(v.where.startswith(image) for v in report.violations), \
+        "\n".join(map(str, report.violations))
+    assert channel.bop.content == "rgb" or any(v.path == rel for v in report.violations)
