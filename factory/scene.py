@@ -63,9 +63,18 @@ class TargetSource:
     n_variants: int
     variant_vertices: Callable[[int], np.ndarray]
     usable: Optional[tuple[int, ...]] = None
+    _models: dict = field(default_factory=dict, compare=False, repr=False)
 
     def usable_variants(self) -> Sequence[int]:
         return range(self.n_variants) if self.usable is None else self.usable
+
+    def model(self, variant: int) -> ObjectModel:
+        """The model of ``variant`` (-1: the canonical one), built once per source, so its trimesh
+        and normals (the renderer's surface tables need them) are computed once per worker."""
+        if variant not in self._models:
+            self._models[variant] = self.canonical if variant < 0 else \
+                self.canonical.with_vertices(self.variant_vertices(variant))
+        return self._models[variant]
 
 
 @dataclass(frozen=True)
@@ -151,9 +160,8 @@ def build_scene(targets: Sequence[TargetSource], distractors: Sequence[ObjectMod
     picks = _choose_targets(targets, scene_cfg.n_targets, rng=choice_rng)
     candidates: list[Placed] = []
     for source, variant in picks:
-        vertices = source.canonical.vertices if variant < 0 else source.variant_vertices(variant)
-        model = source.canonical.with_vertices(vertices)
-        body = BodySpec(key=(model.obj_id, variant), vertices=vertices, faces=model.faces, is_target=True)
+        model = source.model(variant)
+        body = BodySpec(key=(model.obj_id, variant), vertices=model.vertices, faces=model.faces, is_target=True)
         candidates.append(Placed(model, source.canonical.vertices, model.obj_id, variant, True, np.eye(4), body))
     if distractors and scene_cfg.n_distractors:
         for index in choice_rng.integers(len(distractors), size=scene_cfg.n_distractors):
@@ -177,29 +185,39 @@ def build_scene(targets: Sequence[TargetSource], distractors: Sequence[ObjectMod
                                 shininess=float(look_rng.uniform(*scene_cfg.shininess)), base_color=base))
     center = np.mean([p.T_world_model[:3, 3] for p in kept if p.is_target], axis=0)
     lights, ambient = draw_lights(render_cfg, rng=look_rng, center=np.array([center[0], center[1], 0.0]))
+    start = time.perf_counter()
     renderer = SceneRenderer(surfaces, lights, ambient, render_cfg)
+    renderer_seconds = time.perf_counter() - start
     K = intrinsics(camera_cfg)
     target_ids = {i for i, p in enumerate(kept, start=1) if p.is_target}
 
     def shows_a_target(T_w2c: np.ndarray) -> bool:
         return bool(renderer.instances_seen(K, T_w2c, camera_cfg.width, camera_cfg.height) & target_ids)
 
+    start = time.perf_counter()
     views = sample_views(camera_cfg, rng=view_rng, center=center, accept=shows_a_target)
+    timings = {"physics": physics_seconds, "renderer": renderer_seconds, "views": time.perf_counter() - start}
     cycles = None
     if render_cfg.backend == "cycles":  # its own child generator: every draw above stays the same
         cycles = CyclesRenderer(surfaces, lights, render_cfg.cycles, rng=rng.spawn(1)[0], focus=center)
     return Scene(objects=kept, renderer=renderer, K=K, views=views, width=camera_cfg.width, height=camera_cfg.height,
-                 dropped=int((~result.kept).sum()), drop_summary=result.summary(), timings={"physics": physics_seconds},
+                 dropped=int((~result.kept).sum()), drop_summary=result.summary(), timings=timings,
                  cycles=cycles)
 
 
 def make_scene(targets: Sequence[TargetSource], distractors: Sequence[ObjectModel], scene_cfg: SceneConfig,
                camera_cfg: CameraConfig, render_cfg: RenderConfig, *, rng: np.random.Generator,
                shape_cache: Optional[ShapeCache] = None, timings: Optional[dict] = None) -> Iterator[Frame]:
-    """The frames of one scene, streamed (see ``build_scene``); stage seconds add up in ``timings``."""
+    """The frames of one scene, streamed (see ``build_scene``); stage seconds add up in ``timings``:
+    the scene's (physics; renderer: BVH and surface tables; views: drawing accepted cameras;
+    scene_other: choosing, placing, scenery, the Cycles scene) and each frame's render stages
+    (``SceneRenderer.render``)."""
     scene_rng, frame_rng = rng.spawn(2)
+    start = time.perf_counter()
     scene = build_scene(targets, distractors, scene_cfg, camera_cfg, render_cfg, rng=scene_rng, shape_cache=shape_cache)
     if timings is not None:
-        timings["physics"] = timings.get("physics", 0.0) + scene.timings["physics"]
+        scene.timings["scene_other"] = time.perf_counter() - start - sum(scene.timings.values())
+        for key, value in scene.timings.items():
+            timings[key] = timings.get(key, 0.0) + value
         scene.timings = timings
     yield from scene.frames(rng=frame_rng)

@@ -26,3 +26,17 @@ def test_all_usable_draws_as_without_the_filter():
     a = _choose_targets(plain, 7, rng=np.random.default_rng(4))
     b = _choose_targets(listed, 7, rng=np.random.default_rng(4))
     assert [(s.canonical.obj_id, v) for s, v in a] == [(s.canonical.obj_id, v) for s, v in b]
+
+
+def test_variant_models_are_built_once_per_source():
+    canonical = mesh_model(trimesh.creation.box((0.05, 0.05, 0.05)), obj_id=1)
+    calls = []
+
+    def variant_vertices(i):
+        calls.append(i)
+        return canonical.vertices * (1.0 + 0.1 * i)
+
+    target = TargetSource(canonical, 3, variant_vertices)
+    first = target.model(2)
+    assert target.model(2) is first and target.model(-1) is canonical and calls == [2]
+    assert np.array_equal(first.vertices, canonical.vertices * 1.2) and np.array_equal(first.faces, canonical.faces)
