@@ -44,7 +44,7 @@ def main() -> None:
     print(f"CPU default step {default:.3f} s vs GPU config on this CPU {baseline:.3f} s ({baseline / default:.1f}x)")
     print(f"  -> the CPU default on the demo run (2682 crops x 36 epochs = 3024 steps): "
           f"about {default * 3024 / 60:.1f} min of steps")
-    from tests.factory.train.synthetic import SyntheticSource
+    from factory.train.synthetic import SyntheticSource
     src = SyntheticSource(n_scenes=4, views=3, per_scene=3, obj_ids=(1, 4, 6))
     start = time.perf_counter()
     for i in range(len(src)):

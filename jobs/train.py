@@ -2,19 +2,22 @@
 
     forge-train data=RUN_DIR_OR_BOP_DIR out_dir=DIR               # CPU default (64 px)
     forge-train train=gpu data=... out_dir=DIR device=cuda        # the bigger config
-    forge-train data=synthetic:scenes-8_views-4 out_dir=DIR      # smoke run (source checkout)
+    forge-train data=synthetic:scenes-8_views-4 out_dir=DIR      # smoke run
+    forge-train data=BOP_REAL init=SYNTH_OUT_DIR out_dir=DIR     # fine-tune; metrics before and after
 
 Every epoch writes ``out_dir/checkpoints/last.pt`` (model, optimizer, scheduler, epoch, loss
 history, torch RNG state); a rerun with the same out_dir resumes from it and continues the
 same curve (refused with the differing keys when the config changed). At the end the
 held-out test split is evaluated: ``metrics.json`` (top-level ``median_te_mm``,
-``median_re_deg``, per-object figures), ``records.json`` (per crop), box plots
+``median_re_deg``, ``ar_mssd``, ``ar_mspd``, per-object figures, ``bop``: BOP's scores),
+``records.json`` (per crop), ``results.csv`` and ``targets.json`` (the predictions as a BOP
+results file and the crops as BOP targets: ``forge-eval`` scores them alike), box plots
 ``te_box.png``, ``re_box.png``, ``coord_err_box.png`` and ``panels.png``.
 """
 import dataclasses
+import io
 import json
 import logging
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,7 +30,7 @@ from omegaconf import MISSING, DictConfig
 
 from factory.config import ConfigError, require_choice
 from factory.rng import derive_rng
-from factory.train.dataset import CropDataset, EpochSampler, FrameSource, index_crops, split_crops
+from factory.train.dataset import CropDataset, EpochSampler, FrameSource, image_id, index_crops, split_crops
 from factory.train.loop import TrainConfig, evaluate_losses, evaluate_poses, train_epoch
 from factory.train.metrics import Estimate, bop_scores, summarize
 from factory.train.model import Pix2PoseNet, count_parameters
@@ -38,6 +41,7 @@ from jobs.train_data import open_frame_source
 from storage.bop import bop_obj_id
 from storage.bop_results import write_results, write_targets
 from storage.images import write_png
+from storage.location import write_atomic
 
 log = logging.getLogger("poseforge.train")
 
@@ -54,6 +58,7 @@ class TrainJob:
     out_dir: str = MISSING
     device: str = "auto"
     keep_checkpoints: int = 2
+    init: str = ""  # a checkpoint (.pt or a forge-train out_dir) to fine-tune from
     train: TrainConfig = field(default_factory=TrainConfig)
 
 
@@ -83,15 +88,13 @@ def curve_fingerprint(data: str, config: TrainConfig) -> dict:
 
 
 def _write_json(path: Path, payload) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(payload, indent=2, default=float))
-    os.replace(tmp, path)
+    write_atomic(path, json.dumps(payload, indent=2, default=float).encode())
 
 
 def _save_checkpoint(path: Path, state: dict) -> None:
-    tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    write_atomic(path, buffer.getvalue())
 
 
 def _subset(refs: list, cap: int, seed: int, stage: str) -> list:
@@ -167,13 +170,6 @@ def write_figures(out_dir: Path, records: list[dict], samples: list[dict], names
     return written
 
 
-def image_id(source: FrameSource, index: int) -> tuple[int, int]:
-    """(scene_id, im_id) of frame ``index`` as a BOP folder names it: the source's ``image_id``
-    where it has one (``storage.bop.BopDataset``), else scene 0 and the frame index."""
-    named = getattr(source, "image_id", None)
-    return tuple(int(v) for v in named(index)) if named is not None else (0, int(index))
-
-
 def bop_evaluation(source: FrameSource, dataset: CropDataset, records: list[dict]):
     """The BOP view of an evaluation: (estimates, ground truths, targets, scoring objects).
 
@@ -201,9 +197,48 @@ def bop_evaluation(source: FrameSource, dataset: CropDataset, records: list[dict
     return estimates, gts, targets, objects
 
 
+HEADLINE = ("median_te_mm", "median_re_deg", "add_recall", "ar_mssd", "ar_mspd", "pose_found", "n")
+
+
+def evaluate_model(model, source: FrameSource, dataset: CropDataset, loader, config: TrainConfig,
+                   device: torch.device, names: dict):
+    """(metrics, records, samples, estimates, targets) of ``model`` on ``dataset``'s crops:
+    ``summarize``'s per-crop figures plus ``bop`` (``bop_scores``) and top-level ar_mssd, ar_mspd."""
+    records, samples = evaluate_poses(model, loader, source.objects, config.pnp, device, seed=config.seed,
+                                      n_samples=config.eval.n_panels)
+    metrics = summarize(records, names)
+    estimates, gts, targets, bop_objects = bop_evaluation(source, dataset, records)
+    metrics["bop"] = bop_scores(estimates, gts, targets, bop_objects, {i: e.name for i, e in bop_objects.items()})
+    metrics.update(ar_mssd=metrics["bop"]["ar_mssd"], ar_mspd=metrics["bop"]["ar_mspd"])
+    return metrics, records, samples, estimates, targets
+
+
+def load_init(init: str, model: torch.nn.Module, fingerprint: dict, device: torch.device) -> torch.nn.Module:
+    """``model`` with the weights of checkpoint ``init`` (a .pt file or a forge-train out_dir,
+    whose checkpoints/last.pt is used). ConfigError('init', ...) when it is missing or was
+    trained with another network (the differing ``model.*`` / ``crop.size`` keys named)."""
+    path = Path(init)
+    if path.is_dir():
+        path = path / "checkpoints" / "last.pt"
+    if not path.is_file():
+        raise ConfigError("init", f"{init}: no checkpoint there (a .pt file or a forge-train out_dir)")
+    state = torch.load(path, map_location=device, weights_only=False)
+    theirs = state.get("fingerprint", {})
+    diff = sorted(k for k in fingerprint if (k.startswith("model.") or k == "crop.size") and theirs.get(k) != fingerprint[k])
+    if diff:
+        raise ConfigError("init", f"{path} holds another network: " + ", ".join(
+            f"train.{k} {theirs.get(k)!r} there, {fingerprint[k]!r} here" for k in diff))
+    model.load_state_dict(state["model"])
+    return model
+
+
 def run_training(data: str, source: FrameSource, config: TrainConfig, out_dir: str, device: torch.device, *,
-                 keep_checkpoints: int = 2) -> dict:
+                 keep_checkpoints: int = 2, init: str = "") -> dict:
     """Train (or resume) and evaluate; returns the metrics written to ``out_dir/metrics.json``.
+
+    ``init`` : a checkpoint to start from (fine-tuning, e.g. a model trained on synthetic data
+    tuned on annotated recordings): the weights are loaded before the first epoch, and the
+    metrics gain ``before``, the same figures of the initial model on the same test crops.
 
     ``checkpoints/last.pt`` is rewritten after every epoch; of the per-epoch copies
     ``epoch_NNN.pt`` the newest ``keep_checkpoints`` are kept (0: none).
@@ -237,9 +272,12 @@ def run_training(data: str, source: FrameSource, config: TrainConfig, out_dir: s
     model = Pix2PoseNet(config.model).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=o.lr, weight_decay=o.weight_decay)
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=o.lr_gamma)
-    fingerprint = curve_fingerprint(data, config)
+    fingerprint = curve_fingerprint(data, config) | ({"init": init} if init else {})
     history, start_epoch = [], 0
     last = ckpt_dir / "last.pt"
+    if init and not last.is_file():
+        load_init(init, model, fingerprint, device)
+        log.info("initialised from %s", init)
     if last.is_file():
         state = torch.load(last, map_location=device, weights_only=False)
         diff = {k: (state["fingerprint"].get(k), v) for k, v in fingerprint.items() if state["fingerprint"].get(k) != v}
@@ -283,15 +321,17 @@ def run_training(data: str, source: FrameSource, config: TrainConfig, out_dir: s
 
     start = time.perf_counter()
     test_loader = _loader(datasets["test"], config.eval.batch_size, o.num_workers)
-    records, samples = evaluate_poses(model, test_loader, source.objects, config.pnp, device, seed=config.seed,
-                                      n_samples=config.eval.n_panels)
     names = _object_names(source)
-    metrics = summarize(records, names)
-    estimates, gts, targets, bop_objects = bop_evaluation(source, datasets["test"], records)
-    metrics["bop"] = bop_scores(estimates, gts, targets, bop_objects, {i: e.name for i, e in bop_objects.items()})
-    metrics.update(ar_mssd=metrics["bop"]["ar_mssd"], ar_mspd=metrics["bop"]["ar_mspd"])
+    metrics, records, samples, estimates, targets = evaluate_model(model, source, datasets["test"], test_loader,
+                                                                   config, device, names)
     write_results(out / "results.csv", estimates)
     write_targets(out / "targets.json", targets)
+    if init:
+        before, *_ = evaluate_model(load_init(init, Pix2PoseNet(config.model).to(device), fingerprint, device),
+                                    source, datasets["test"], test_loader, config, device, names)
+        metrics["before"] = {k: before[k] for k in HEADLINE}
+        metrics["init"] = init
+        log.info("before fine-tuning: %s", ", ".join(f"{k} {_fmt(before[k])}" for k in HEADLINE))
     metrics.update(thesis_reference=THESIS_REFERENCE, epochs=len(history), device=str(device),
                    crops={k: len(v) for k, v in splits.items()},
                    final_train_loss=history[-1]["train"]["loss"] if history else None,
@@ -319,7 +359,8 @@ def main(cfg: DictConfig) -> None:
     if cfg.keep_checkpoints < 0:
         raise ConfigError("keep_checkpoints", f"{cfg.keep_checkpoints} must be >= 0")
     source = open_frame_source(cfg.data)
-    run_training(cfg.data, source, config, cfg.out_dir, device, keep_checkpoints=cfg.keep_checkpoints)
+    run_training(cfg.data, source, config, cfg.out_dir, device, keep_checkpoints=cfg.keep_checkpoints,
+                 init=cfg.init)
 
 
 if __name__ == "__main__":

@@ -20,6 +20,8 @@ An object with
     Which scene the view belongs to (e.g. ``(shard_id, scene_index)`` or a BOP scene id);
     views of one scene never land in two splits. Must be cheap; its ``repr`` must be stable
     across processes (ints, strings, tuples of them).
+``image_id(index: int) -> (scene_id, im_id)`` (optional)
+    How a BOP export of the source names the frame; results files use it (``image_id``).
 
 Multi-process safety: the source is pickled into (or forked with) DataLoader workers. It
 must be picklable and must not carry open handles (zarr groups, files) across processes:
@@ -93,6 +95,13 @@ class FrameSource(Protocol):
     def instances(self, index: int) -> Sequence[InstanceGT]: ...
 
     def scene_key(self, index: int) -> Hashable: ...
+
+
+def image_id(source: FrameSource, index: int) -> tuple[int, int]:
+    """(scene_id, im_id) of frame ``index`` as a BOP folder names it: the source's optional
+    ``image_id(index)`` (``storage.bop.BopDataset`` has one), else scene 0 and the frame index."""
+    named = getattr(source, "image_id", None)
+    return tuple(int(v) for v in named(index)) if named is not None else (0, int(index))
 
 
 class PerProcess:

@@ -1,7 +1,6 @@
 import json
 import subprocess
 import sys
-import types
 
 import pytest
 import torch
@@ -11,11 +10,17 @@ from factory.config import ConfigError
 from factory.train.crops import CropConfig
 from factory.train.loop import EvalConfig, OptimConfig, TrainConfig
 from factory.train.model import ModelConfig
+from factory.train.coordinates import RenderedCoordinates
 from jobs.common import CONF_DIR, JobFailed, stage_config
-from jobs.train import run_training
+from jobs.export_bop import export
+from jobs.fanout import ClusterConfig
+from jobs.train import HEADLINE, run_training
+from jobs import train_data
 from jobs.train_data import open_frame_source
 from storage.images import read_image
-from tests.factory.train.synthetic import SyntheticSource
+from factory.train.synthetic import SyntheticSource
+from storage.bop import BopExportConfig
+from tests.storage.bop_run import build_run
 
 SPEC = "synthetic:scenes-6_views-2_width-160_height-120_focal-170_seed-5"
 
@@ -105,10 +110,9 @@ def test_every_train_option_composes_and_validates(option):
 def test_open_frame_source_dispatches_by_folder(tmp_path, monkeypatch):
     calls = []
     fake = SyntheticSource(n_scenes=2, views=1, width=64, height=48, focal=60.0)
-    for module, function in (("storage.shards", "open_run"), ("storage.bop", "open_bop")):
-        mod = types.ModuleType(module)
-        setattr(mod, function, lambda path, f=function: calls.append((f, path)) or fake)
-        monkeypatch.setitem(sys.modules, module, mod)
+    monkeypatch.setattr(train_data, "open_run", lambda path: calls.append(("open_run", path)) or fake)
+    monkeypatch.setattr(train_data, "open_bop", lambda path, split: calls.append(("open_bop", path, split)) or fake)
+    monkeypatch.setattr(train_data, "with_coordinates", lambda data: data)
     run = tmp_path / "run"
     run.mkdir()
     (run / "run.json").write_text("{}")
@@ -119,22 +123,46 @@ def test_open_frame_source_dispatches_by_folder(tmp_path, monkeypatch):
     (scene_dir / "000001" / "scene_gt.json").write_text("{}")
     assert open_frame_source(str(run)) is fake
     assert open_frame_source(str(bop)) is fake
-    assert open_frame_source(str(scene_dir)) is fake
-    assert calls == [("open_run", str(run)), ("open_bop", str(bop)), ("open_bop", str(scene_dir))]
+    assert open_frame_source(str(scene_dir), split="test") is fake
+    assert calls == [("open_run", str(run)), ("open_bop", str(bop), "train_pbr"), ("open_bop", str(scene_dir), "test")]
     (tmp_path / "plain").mkdir()
     with pytest.raises(ConfigError, match="neither a run directory"):
         open_frame_source(str(tmp_path / "plain"))
-    monkeypatch.setitem(sys.modules, "storage.bop", types.ModuleType("storage.bop"))
-    with pytest.raises(ConfigError, match="open_bop does not exist"):
-        open_frame_source(str(bop))
-    broken = types.ModuleType("storage.shards")
-    broken.open_run = lambda path: object()
-    monkeypatch.setitem(sys.modules, "storage.shards", broken)
-    with pytest.raises(ConfigError, match="without"):
-        open_frame_source(str(run))
+
+
+def test_unreadable_bop_folder_is_a_config_error_naming_it(tmp_path):
+    (tmp_path / "ds" / "train_pbr").mkdir(parents=True)
+    with pytest.raises(ConfigError, match="no such split folder"):
+        open_frame_source(str(tmp_path / "ds"), split="test")
 
 
 def test_synthetic_spec_errors_name_the_key():
     with pytest.raises(ConfigError, match="colour"):
         open_frame_source("synthetic:colour-red")
     assert len(open_frame_source("synthetic:scenes-3_views-2_width-64_height-48")) == 6
+
+
+@pytest.mark.slow
+def test_fine_tuning_on_an_annotated_bop_folder_reports_before_and_after(tmp_path, household):
+    """A model trained on synthetic frames is tuned on a BOP folder without xyz maps (coordinates
+    ray-cast from its models, as for annotated recordings); 'before' is the initial model."""
+    cpu = torch.device("cpu")
+    built = build_run(tmp_path / "run", household, committed=(0, 1))
+    export(built.url, str(tmp_path / "real"), BopExportConfig(xyz=False), ClusterConfig(mode="serial"))
+    synth = run_training(SPEC, open_frame_source(SPEC), tiny_config(1), str(tmp_path / "synth"), cpu)
+    real = open_frame_source(str(tmp_path / "real"))
+    assert isinstance(real, RenderedCoordinates)
+    config = TrainConfig(**{**tiny_config(2).__dict__, "crop": CropConfig(size=32, min_px_visib=16)})
+    tuned = run_training(str(tmp_path / "real"), real, config, str(tmp_path / "tuned"), cpu,
+                         init=str(tmp_path / "synth"))
+    assert synth["n"] > 0 and tuned["init"] == str(tmp_path / "synth")
+    assert set(tuned["before"]) == set(HEADLINE) and tuned["before"]["n"] == tuned["n"]
+    state = torch.load(tmp_path / "synth" / "checkpoints" / "last.pt", weights_only=False)
+    again = run_training(str(tmp_path / "real"), real, config, str(tmp_path / "tuned"), cpu,
+                         init=str(tmp_path / "synth"))  # resumes the finished run: same figures
+    assert again["before"] == tuned["before"] and again["median_te_mm"] == tuned["median_te_mm"]
+    tuned_state = torch.load(tmp_path / "tuned" / "checkpoints" / "last.pt", weights_only=False)
+    assert any(not torch.equal(tuned_state["model"][k], state["model"][k]) for k in state["model"])
+    wider = TrainConfig(**{**config.__dict__, "model": ModelConfig(base_channels=12, depth=2)})
+    with pytest.raises(ConfigError, match="model.base_channels"):
+        run_training(str(tmp_path / "real"), real, wider, str(tmp_path / "other"), cpu, init=str(tmp_path / "synth"))

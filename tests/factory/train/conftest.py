@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from tests.factory.train.synthetic import SyntheticSource
+from factory.train.synthetic import SyntheticSource
 
 
 @pytest.fixture(autouse=True, scope="session")

@@ -81,7 +81,7 @@ def test_crop_window_is_centred_square_and_enlarged():
 
 
 def test_amodal_box_covers_the_occluded_part():
-    from tests.factory.train.synthetic import SyntheticSource
+    from factory.train.synthetic import SyntheticSource
     src = SyntheticSource(n_scenes=8, views=2, per_scene=2, obj_ids=(4, 6), seed=11)
     occluded = [(i, g) for i in range(len(src)) for g in src.instances(i) if 0.2 < g.visib_fract < 0.9]
     assert occluded, "the fixture scenes should contain a partly occluded instance"

@@ -19,6 +19,7 @@ from factory.frame import Frame, InstanceGT, set_bit_plane
 from factory.objects.model import ObjectModel
 from factory.raycast import RayScene
 from factory.rng import derive_rng
+from factory.train.coordinates import pixel_rays
 from factory.train.dataset import ObjectEntry
 
 
@@ -45,13 +46,6 @@ def look_at(eye: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarr
     T_c2w[:3, :3] = np.stack([x, y, z], axis=1)
     T_c2w[:3, 3] = eye
     return np.linalg.inv(T_c2w)
-
-
-def pixel_rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
-    """(H*W, 3) ray directions K^-1 [u, v, 1], row-major."""
-    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
-    pix = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], axis=1)
-    return pix @ np.linalg.inv(K).T
 
 
 def background(width: int, height: int, *, rng: np.random.Generator) -> np.ndarray:
