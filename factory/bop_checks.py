@@ -2,7 +2,7 @@
 
 Conventions are BOP's (``notes/bop-format.md``): millimetres, ``s [u v 1]^T = K (R p + t)``,
 pixel (u, v) is the ray through ``K^-1 [u, v, 1]`` (pixel centres at integer coordinates),
-bboxes ``[x, y, w, h]`` with ``w = x_max - x_min``. ``storage.bop.check_bop`` reads the files
+bboxes ``[x, y, w, h]`` with ``w = x_max - x_min``. ``storage.bop.check`` reads the files
 and turns these numbers into violations.
 """
 from __future__ import annotations
@@ -50,6 +50,25 @@ def clip_bbox(bbox, width: int, height: int) -> tuple[int, int, int, int]:
     if x1 < x0 or y1 < y0:
         return (-1, -1, -1, -1)
     return (x0, y0, x1 - x0, y1 - y0)
+
+
+def union_bbox(a, b) -> tuple[int, int, int, int]:
+    """The smallest bbox holding bboxes ``a`` and ``b`` (an empty one, ``w < 0``, adds nothing)."""
+    if a[2] < 0:
+        return tuple(b)
+    if b[2] < 0:
+        return tuple(a)
+    x0, y0 = min(a[0], b[0]), min(a[1], b[1])
+    x1, y1 = max(a[0] + a[2], b[0] + b[2]), max(a[1] + a[3], b[1] + b[3])
+    return (x0, y0, x1 - x0, y1 - y0)
+
+
+def expand_bbox(bbox, margin: int) -> tuple[int, int, int, int]:
+    """``bbox`` grown by ``margin`` pixels on every side (an empty one stays empty)."""
+    x, y, w, h = bbox
+    if w < 0:
+        return tuple(bbox)
+    return (x - margin, y - margin, w + 2 * margin, h + 2 * margin)
 
 
 def project(points: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -214,9 +233,10 @@ def depth_agreement(scene: RayScene, K: np.ndarray, R: np.ndarray, t: np.ndarray
     return DepthAgreement(len(ys), int(hit.sum()), int(valid.sum()), float(np.median(diff)), ratio)
 
 
-def rotation_error(R: np.ndarray) -> float:
-    """How far ``R`` is from a rotation: max |R^T R - I| (and inf when det(R) < 0)."""
-    R = np.asarray(R, np.float64)
+def rotation_error(R) -> float:
+    """How far ``R`` ((3, 3), or its 9 numbers row-major) is from a rotation: max |R^T R - I| (and
+    inf when det(R) < 0)."""
+    R = np.asarray(R, np.float64).reshape(3, 3)
     if np.linalg.det(R) < 0:
         return float("inf")
     return float(np.abs(R.T @ R - np.eye(3)).max())

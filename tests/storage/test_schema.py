@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 import zarr
 
+from factory.frame import bit_plane
 from storage import bop, schema
+from storage.bop.check import _Checker
 from storage.images import decode_image, encode_image
 from storage.location import Location
 from storage.runstore import RunStore
@@ -47,7 +49,7 @@ def test_table_is_consistent():
         if channel.bop is not None:
             assert channel.bop.per in ("image", "gt") and channel.bop.content in ("rgb", "depth", "mask", "coded")
             assert channel.check in bop.CHECKS, f"{channel.name}: the checker has no check '{channel.check}'"
-            assert callable(getattr(bop._Checker, bop.CHECKS[channel.check]))
+            assert callable(getattr(_Checker, bop.CHECKS[channel.check]))
         if channel.bop is not None and channel.bop.content == "coded":
             assert channel.to_bop is not None and channel.from_bop is not None, channel.name
     assert len({c.bop.folder for c in schema.BOP_CHANNELS}) == len(schema.BOP_CHANNELS)
@@ -91,7 +93,7 @@ def test_every_bop_channel_is_exported_and_read_back(run, exported):
             value, read = getattr(stored, channel.field), getattr(back, channel.field)
             if channel.bop.content == "mask":
                 for b, s in zip(back.instances, targets):
-                    assert np.array_equal(bop.bit_plane(read, b.instance_id), bop.bit_plane(value, s.instance_id))
+                    assert np.array_equal(bit_plane(read, b.instance_id), bit_plane(value, s.instance_id))
             elif channel.bop.content == "coded":
                 for b, s in zip(back.instances, targets):
                     owned = stored.instance == s.instance_id

@@ -1,0 +1,49 @@
+"""BOP datasets: the layout and its records (``layout``), the export of a run (``export``), a reader
+(``reader``: ``open_bop``) and the checker (``check``: ``check_bop``). The names below are the
+package's public API; import them from ``storage.bop``.
+
+Rules: ``notes/bop-format.md`` (bop_toolkit's layout, JSON style, masks, gt_info definitions).
+What this module adds to the standard layout, all optional for readers of other datasets::
+
+    DATASET/
+      camera.json                         fx, fy, cx, cy, width, height, depth_scale (first frame's camera)
+      export.json                         which run and options made this dataset (a re-export must match)
+      models/obj_XXXXXX.ply (+ .png)      mm; one model per (object, variant) seen in the scenes
+      models/models_info.json             diameter, min/size; symmetries for canonical models only
+      models/variants.json                per obj_id: base_obj_id, variant_id (-1 = canonical), name
+      models/xyz_normalisation.json       per base obj_id: min, size (mm) of the canonical model's bbox
+      train_pbr/<shard:06d>/              one scene folder per committed shard (scene id = shard id)
+        rgb/ depth/ mask/ mask_visib/     as BOP
+        xyz/{im:06d}_{gt:06d}.png         canonical coordinates of the surface seen, cropped to bbox_visib
+        scene_camera.json scene_gt.json scene_gt_info.json scene_gt_coco.json
+        export_record.json                completion marker and provenance (written last, see below)
+
+Deformed objects: a deformed instance has its own obj_id, ``1000 * base_obj_id + variant_id + 1``
+(the canonical model keeps ``base_obj_id``), with its deformed mesh in ``models/``; every BOP
+tool then uses the geometry that is really in the image. ``variants.json`` maps ids back.
+
+xyz maps: ``xyz/{im}_{gt}.png`` is a 16-bit RGB PNG covering gt's ``bbox_visib`` (``h + 1`` rows,
+``w + 1`` columns from ``(x, y)``). At pixels where that instance is the surface seen, channel c
+holds ``1 + round(65534 * (p_c - min_c) / size_c)`` for the canonical-model point p (mm) and
+the base object's ``xyz_normalisation`` (min, size); 0 means no value. Nothing is written for a
+gt with no visible pixel.
+
+Completion: a scene is written into ``DATASET/.partial/`` and renamed into the split folder
+when whole, with ``export_record.json`` written last inside it; a scene folder counts as done
+only with a record naming the same shard and commit checksums. Readers therefore never see a
+half-written scene; a leftover partial folder is deleted and the scene redone.
+"""
+
+from storage.bop.layout import (DEFAULT_SPLIT, DEPTH_SCALE, EXPORT_JSON, EXPORT_RECORD, MAX_VARIANT_ID, MODELS_DIR,
+                                MODELS_INFO, PARTIAL_DIR, SCENE_FILES, SCENE_RE, VARIANTS_JSON, VARIANT_ID_FACTOR,
+                                XYZ_NORMALISATION, ModelEntry, bop_file_name, bop_json_text, bop_obj_id, camera_record,
+                                coco_bbox, depth_name, find_rgb, gt_context, gt_info_record, gt_mask, gt_record,
+                                gt_window, int_keys, mask_name, mask_png, mask_rle, model_entry, model_info_record,
+                                model_ply, read_json, read_models_tables, rgb_name, rle_mask, scene_dir,
+                                write_bop_json, write_camera, write_models)
+from storage.bop.export import (BopExportConfig, ExportLock, ExportPlan, check_or_write_export_json, clear_partials,
+                                export_shard, export_shard_from, frame_targets, plan_export, prepare_dataset,
+                                scene_done, target_models, utc_date)
+from storage.bop.reader import BopDataset, load_objects, open_bop, ply_header, read_ply_mesh
+from storage.bop.check import CHECKS, CheckLimits, CheckReport, Violation, check_bop
+from storage.schema import XYZ_LEVELS, decode_xyz, encode_xyz

@@ -1,0 +1,325 @@
+"""The export of a run's committed shards into a BOP dataset (``forge-export``'s units of work):
+the options, one shard -> one scene folder (written aside and renamed whole, a completion record
+last), and the dataset-level steps (plan, ``export.json``, camera, models, leftovers, lock).
+
+Every channel of ``storage.schema.BOP_CHANNELS`` is written from the shard's stored arrays, read
+through ``storage.shards.ShardReader``.
+"""
+import datetime
+import json
+import os
+import re
+import shutil
+import socket
+import uuid
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Dict, List, Optional
+
+import numpy as np
+
+from factory.config import require, require_choice
+from factory.frame import MAX_INSTANCES, InstanceGT
+from storage import schema
+from storage.bop.layout import (DEFAULT_SPLIT, EXPORT_JSON, EXPORT_RECORD, PARTIAL_DIR, VISIB_FRACT_IGNORE,
+                                XYZ_NORMALISATION, ModelEntry, bop_file_name, bop_obj_id, camera_record, coco_bbox,
+                                gt_context, gt_info_record, gt_mask, gt_record, gt_window, int_keys, mask_png,
+                                mask_rle, model_entry, read_json, rgb_name, scene_dir, write_bop_json, write_camera,
+                                write_models)
+from storage.images import encode_image
+from storage.location import Location
+from storage.objects_store import StoredObject
+from storage.runstore import config_diff, pid_alive
+from storage.shards import ShardReader
+
+
+@dataclass
+class BopExportConfig:
+    """What goes into the exported BOP folder (Hydra schema ``export.bop``)."""
+
+    split: str = DEFAULT_SPLIT
+    rgb_format: str = "jpg"  # jpg (BOP's PBR splits) or png (lossless)
+    jpeg_quality: int = 95
+    xyz: bool = True  # xyz/ coordinate maps and models/xyz_normalisation.json
+    coco: bool = True  # scene_gt_coco.json
+    dataset_name: str = ""  # COCO supercategory / description; empty: the out_dir's folder name
+
+    def __post_init__(self):
+        require(bool(re.fullmatch(r"[A-Za-z0-9_]+", self.split)), "split",
+                f"'{self.split}' must be a plain folder name (letters, digits, _)")
+        require_choice(self.rgb_format, "rgb_format", ["jpg", "png"])
+        require(1 <= self.jpeg_quality <= 100, "jpeg_quality", f"must be in [1, 100], got {self.jpeg_quality}")
+
+    def identity(self) -> dict:
+        """The options a dataset is made with (``export.json``); a re-export must use the same."""
+        return {"split": self.split, "rgb_format": self.rgb_format, "jpeg_quality": int(self.jpeg_quality),
+                "xyz": bool(self.xyz), "coco": bool(self.coco)}
+
+
+def scene_done(folder: Path, shard_record: dict) -> bool:
+    """Is ``folder`` a complete export of the committed shard whose commit record is ``shard_record``?"""
+    path = Path(folder) / EXPORT_RECORD
+    if not path.is_file():
+        return False
+    try:
+        record = read_json(path)
+    except ValueError:
+        return False
+    return record.get("shard_id") == shard_record["shard_id"] and record.get("checksums") == shard_record["checksums"]
+
+
+def frame_targets(gts: Sequence[InstanceGT]) -> List[InstanceGT]:
+    """The instances of a frame that are objects of the dataset, in gt order (by instance id)."""
+    return sorted((g for g in gts if g.is_target), key=lambda g: g.instance_id)
+
+
+def target_models(reader) -> set:
+    """{(obj_id, variant_id)} of the targets in a shard (from its instance table, no image read)."""
+    t = reader.instances
+    keep = t["is_target"].astype(bool)
+    return {(int(o), int(v)) for o, v in zip(t["obj_id"][keep], t["variant_id"][keep])}
+
+
+def _coco_header(config: BopExportConfig, dataset_name: str, date: str, obj_ids: Sequence[int]) -> dict:
+    year = int(date[:4]) if date[:4].isdigit() else 0
+    return {"info": {"description": f"{dataset_name}_{config.split}", "url": "", "version": "0.1.0", "year": year,
+                     "contributor": "poseforge", "date_created": date},
+            "licenses": [], "categories": [{"id": int(i), "name": str(i), "supercategory": dataset_name} for i in obj_ids],
+            "images": [], "annotations": []}
+
+
+def _image_file(channel: schema.Channel, value: np.ndarray, config: BopExportConfig) -> bytes:
+    """Bytes of a per-image file: rgb as the export's format, depth (stored 0.1 mm) as a 16-bit PNG."""
+    if channel.bop.content == "rgb":
+        return encode_image(value, f".{config.rgb_format}", jpeg_quality=config.jpeg_quality)
+    return encode_image(value, ".png")
+
+
+def export_shard(root: Path, reader, config: BopExportConfig, *, dataset_name: str, date: str,
+                 normalisation: Optional[Mapping[int, dict]] = None) -> dict:
+    """Write the committed shard of ``reader`` (a ``storage.shards.ShardReader``) as scene folder
+    ``split/<shard_id:06d>`` of the BOP dataset at ``root``; returns its export record.
+
+    Every channel of ``schema.BOP_CHANNELS`` is written: per-image files from the stored arrays
+    (depth is the stored uint16 as is: 0.1 mm steps = BOP's PBR depth_scale), gt masks from the
+    stored bit planes, coded files (xyz/) by their channel's kernel; gt_info is the store's table
+    (computed once, at render time). The scene is assembled in ``root/.partial`` and renamed into
+    place whole. ``normalisation``: base obj_id -> {"min", "size"} mm (``models/xyz_normalisation.json``),
+    needed when ``config.xyz``.
+    """
+    root = Path(root)
+    shard_id = int(reader.shard_id)
+    if config.xyz and normalisation is None:
+        raise ValueError("export_shard: config.xyz needs the models' xyz normalisation (write the models first)")
+    work = root / PARTIAL_DIR / f"{config.split}-{shard_id:06d}-{uuid.uuid4().hex[:12]}"
+    channels = [c for c in schema.BOP_CHANNELS if config.xyz or c.bop.content != "coded"]
+    for channel in channels:
+        (work / channel.bop.folder).mkdir(parents=True, exist_ok=True)
+    per_image = [c for c in channels if c.bop.per == "image"]
+    masks = [c for c in channels if c.bop.content == "mask"]
+    coded = [c for c in channels if c.bop.content == "coded"]
+    silhouette = next(c for c in masks if c.check == "mask")
+    visible = next(c for c in masks if c.check == "mask_visib")
+    ext = config.rgb_format
+    scene_camera, scene_gt, scene_gt_info = {}, {}, {}
+    coco_images, coco_annotations, used = [], [], set()
+    n_gt = 0
+    for im_id, stored in enumerate(reader.stored_frames()):
+        height, width = stored["instance"].shape
+        for channel in per_image:
+            (work / bop_file_name(channel, im_id, ext=ext)).write_bytes(_image_file(channel, stored[channel.name], config))
+        decoded = {c.name: stored[c.name] if c.from_store is None else c.from_store(stored[c.name], schema.FrameContext(
+            f"shard {shard_id} frame {im_id}", stored["instance"])) for c in coded}
+        gts = frame_targets(reader.instance_gts(im_id))
+        if len(gts) > MAX_INSTANCES:
+            raise ValueError(f"shard {shard_id} frame {im_id}: {len(gts)} targets exceed {MAX_INSTANCES}")
+        coco_images.append({"id": im_id, "file_name": rgb_name(im_id, ext), "width": int(width), "height": int(height),
+                            "date_captured": date, "license": 1, "coco_url": "", "flickr_url": ""})
+        records = []
+        for gt_id, g in enumerate(gts):
+            bop_id = bop_obj_id(g.obj_id, g.variant_id)
+            used.add(bop_id)
+            records.append(gt_record(bop_id, g.T_m2c))
+            planes = {c.name: gt_mask(stored[c.name], g) for c in masks}
+            for channel in masks:
+                (work / bop_file_name(channel, im_id, gt_id)).write_bytes(mask_png(planes[channel.name]))
+            if g.bbox_visib[2] >= 0:
+                window = gt_window(g)
+                context = gt_context(stored["instance"][window] == g.instance_id, normalisation, g.obj_id)
+                for channel in coded:
+                    values = channel.to_bop(decoded[channel.name][window], context)
+                    (work / bop_file_name(channel, im_id, gt_id)).write_bytes(encode_image(values, ".png"))
+            full, seen = planes[silhouette.name], planes[visible.name]
+            if config.coco and seen.any() and full.any():
+                coco_annotations.append({"id": len(coco_annotations) + 1, "image_id": im_id, "category_id": bop_id,
+                                         "iscrowd": 0, "area": int(seen.sum()), "bbox": coco_bbox(full),
+                                         "segmentation": mask_rle(seen), "width": int(width), "height": int(height),
+                                         "ignore": bool(g.visib_fract < VISIB_FRACT_IGNORE)})
+        n_gt += len(gts)
+        scene_camera[im_id] = camera_record(stored["K"], stored["T_w2c"])
+        scene_gt[im_id] = records
+        scene_gt_info[im_id] = [gt_info_record(g) for g in gts]
+    write_bop_json(work / "scene_camera.json", scene_camera)
+    write_bop_json(work / "scene_gt.json", scene_gt)
+    write_bop_json(work / "scene_gt_info.json", scene_gt_info)
+    if config.coco:
+        coco = _coco_header(config, dataset_name, date, sorted(used))
+        coco["images"], coco["annotations"] = coco_images, coco_annotations
+        (work / "scene_gt_coco.json").write_text(json.dumps(coco))
+    record = {"format": "poseforge-bop-scene", "format_version": 1, "shard_id": shard_id,
+              "checksums": reader.record["checksums"], "n_images": len(reader), "n_gt": n_gt,
+              "options": config.identity(), "obj_ids": sorted(used),
+              "scene_index": [reader.scene_index(i) for i in range(len(reader))],
+              "view_index": [reader.view_index(i) for i in range(len(reader))]}
+    write_bop_json(work / EXPORT_RECORD, record)
+    final = scene_dir(root, config.split, shard_id)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    if final.exists():
+        shutil.rmtree(final)
+    os.rename(work, final)
+    return record
+
+
+def check_or_write_export_json(root: Path, identity: dict) -> None:
+    """Record what makes this dataset (run, its config hash, export options) or refuse a mismatch."""
+    path = Path(root) / EXPORT_JSON
+    if path.is_file():
+        held = read_json(path)
+        if held.get("run_config_hash") != identity["run_config_hash"] or held.get("options") != identity["options"]:
+            diff = config_diff({k: held.get(k) for k in ("run_config_hash", "options")},
+                               {k: identity[k] for k in ("run_config_hash", "options")})
+            raise ValueError(f"{root} was exported from another run or with other options; refusing to mix them "
+                             f"(export.json -> this command):\n  " + "\n  ".join(diff)
+                             + "\nUse a new out_dir, or repeat the original command to resume.")
+        return
+    write_bop_json(path, identity)
+
+
+def clear_partials(root: Path, only_empty: bool = False) -> int:
+    """Delete the half-written scenes (``root/.partial``) of an interrupted export; returns how many.
+    ``only_empty``: remove the folder only if nothing is left in it (the end of a clean export)."""
+    partial = Path(root) / PARTIAL_DIR
+    if not partial.is_dir():
+        return 0
+    entries = list(partial.iterdir())
+    if only_empty and entries:
+        return 0
+    shutil.rmtree(partial)
+    return len(entries)
+
+
+class ExportLock:
+    """One exporter per dataset folder: ``root/.export.lock`` (host, pid); a dead holder's lock is taken over."""
+
+    def __init__(self, root: Path):
+        self.path = Path(root) / ".export.lock"
+
+    def __enter__(self):
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        me = {"host": socket.gethostname(), "pid": os.getpid()}
+        for _ in range(2):
+            try:
+                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            except FileExistsError:
+                try:
+                    held = json.loads(self.path.read_text())
+                except (OSError, json.JSONDecodeError):
+                    held = {}
+                if held.get("host") == me["host"] and not pid_alive(int(held.get("pid", -1))):
+                    self.path.unlink(missing_ok=True)
+                    continue
+                raise RuntimeError(f"{self.path.parent} is being exported by pid {held.get('pid')} on "
+                                   f"{held.get('host')}; one exporter per dataset folder. If that process is gone, "
+                                   f"delete {self.path}.") from None
+            with os.fdopen(fd, "w") as fh:
+                json.dump(me, fh)
+            return self
+        raise RuntimeError(f"{self.path}: could not take the export lock")
+
+    def __exit__(self, *exc):
+        self.path.unlink(missing_ok=True)
+
+
+def utc_date(text: str) -> str:
+    """A run's ``created`` stamp (``%Y-%m-%dT%H:%M:%S%z``) as COCO's ``YYYY-MM-DD HH:MM:SS``; '' if unparsable."""
+    try:
+        return datetime.datetime.strptime(text, "%Y-%m-%dT%H:%M:%S%z").strftime("%Y-%m-%d %H:%M:%S")
+    except (TypeError, ValueError):
+        return ""
+
+
+@dataclass
+class ExportPlan:
+    """What an export run does: shards to write, shards already exported, shards left out and why,
+    and the models the scenes to write need."""
+
+    todo: List[int]
+    done: List[int]
+    left: Dict[int, str]
+    models: List[ModelEntry]
+    frames: int = 0
+
+
+def plan_export(store, root: Path, config: BopExportConfig) -> ExportPlan:
+    """Committed shards without a complete scene folder are to do; failed and pending shards are
+    left out (with the failure's reason). ``store``: a ``storage.runstore.RunStore``."""
+    todo, done, left, pairs, frames = [], [], {}, set(), 0
+    for state in store.shard_states():
+        if state.state != "committed":
+            left[state.shard_id] = ("failed: " + str(state.record.get("error", "")) if state.state == "failed"
+                                    else "pending (not committed yet)")
+            continue
+        if scene_done(scene_dir(root, config.split, state.shard_id), state.record):
+            done.append(state.shard_id)
+            continue
+        reader = ShardReader(store.location, state.shard_id)
+        pairs |= target_models(reader)
+        frames += len(reader)
+        todo.append(state.shard_id)
+    names = {obj_id: StoredObject(store.location, obj_id).model.name for obj_id in {o for o, _ in pairs}}
+    models = [model_entry(o, v, names[o]) for o, v in sorted(pairs)]
+    return ExportPlan(todo, done, left, models, frames)
+
+
+def prepare_dataset(store, root: Path, config: BopExportConfig, plan: ExportPlan) -> Optional[Dict[int, dict]]:
+    """Before any scene: ``export.json`` (checked against an earlier export), ``camera.json`` (from
+    the first shard to export, if there is none yet) and the models the plan needs. Returns the
+    xyz normalisation (base obj_id -> {"min", "size"} mm) or None without xyz maps."""
+    root = Path(root)
+    manifest = store.manifest()
+    check_or_write_export_json(root, {"format": "poseforge-bop", "format_version": 1, "run": store.url,
+                                      "run_config_hash": manifest["config_hash"], "options": config.identity()})
+    if plan.todo and not (root / "camera.json").is_file():
+        reader = ShardReader(store.location, plan.todo[0])
+        write_camera(root, reader.stored(0)["K"], reader.width, reader.height)
+    stored = {}
+
+    def stored_object(obj_id: int):
+        if obj_id not in stored:
+            stored[obj_id] = StoredObject(store.location, obj_id)
+        return stored[obj_id]
+
+    canonical = {e.base_obj_id: stored_object(e.base_obj_id).model for e in plan.models}
+    write_models(root, canonical, lambda o, v: stored_object(o).variant_vertices(v), plan.models, xyz=config.xyz)
+    if not config.xyz:
+        return None
+    path = root / XYZ_NORMALISATION
+    return int_keys(read_json(path), str(path)) if path.is_file() else {}
+
+
+def export_shard_from(run_url: str, root: Path, shard_id: int, config: BopExportConfig, *, dataset_name: str,
+                      date: str) -> dict:
+    """Export one committed shard of the run at ``run_url`` (a unit of work: skips a complete scene)."""
+    root = Path(root)
+    reader = ShardReader(Location(run_url), shard_id)
+    if scene_done(scene_dir(root, config.split, shard_id), reader.record):
+        return {"shard_id": shard_id, "skipped": True, "n_images": len(reader)}
+    normalisation = None
+    if config.xyz:
+        path = root / XYZ_NORMALISATION
+        normalisation = int_keys(read_json(path), str(path))
+    record = export_shard(root, reader, config, dataset_name=dataset_name, date=date, normalisation=normalisation)
+    return {"shard_id": shard_id, "skipped": False, "n_images": record["n_images"], "n_gt": record["n_gt"]}
+
+
