@@ -14,6 +14,7 @@ import logging
 import os
 import time
 import traceback
+import uuid
 from dataclasses import dataclass, field
 from typing import List
 
@@ -40,10 +41,11 @@ from storage.location import Location
 from storage.objects_store import (StoredObject, object_done, stored_object_ids, variant_chunk_done,
                                    write_canonical, write_variant_chunk)
 from storage.schema import CODECS, object_commit, use_codec_threads
-from storage.runstore import RunConfigMismatch, RunLocked, RunStore
+from storage.runstore import RunConfigMismatch, RunLocked, RunStore, ShardState, digest
 from storage.shards import ShardWriter
 
 log = logging.getLogger("poseforge.generate")
+HEARTBEAT_SECONDS = 30.0  # driver lock heartbeat and shard index, well inside storage.runstore.LOCK_STALE_SECONDS
 
 
 @dataclass
@@ -78,7 +80,8 @@ class StorageConfig:
 class DebugConfig:
     """Fault injection for tests and drills; not part of the run's identity."""
 
-    fail_shards: List[int] = field(default_factory=list)
+    fail_shards: List[int] = field(default_factory=list)  # raise in these shards (a deterministic error)
+    crash_shards: List[int] = field(default_factory=list)  # kill the worker process in these (os._exit, like an OOM kill)
 
 
 @dataclass
@@ -113,6 +116,7 @@ class Settings:
     render: RenderConfig
     storage: StorageConfig = field(default_factory=StorageConfig)
     fail_shards: tuple = ()
+    crash_shards: tuple = ()
 
     def identity(self) -> dict:
         """What makes a run this run: stored in run.json and compared on resume."""
@@ -130,7 +134,7 @@ def settings_from(cfg: DictConfig) -> tuple[Settings, ClusterConfig]:
                         objects=stage_config(cfg, "objects", ObjectsConfig), deform=stage_config(cfg, "deform", DeformConfig),
                         scene=stage_config(cfg, "scene", SceneConfig), camera=stage_config(cfg, "camera", CameraConfig),
                         render=stage_config(cfg, "render", RenderConfig), storage=stage_config(cfg, "storage", StorageConfig),
-                        fail_shards=tuple(debug.fail_shards))
+                        fail_shards=tuple(debug.fail_shards), crash_shards=tuple(debug.crash_shards))
     return settings, stage_config(cfg, "cluster", ClusterConfig)
 
 
@@ -201,8 +205,10 @@ class InjectedFailure(RuntimeError):
 def shard_task(settings: Settings, shard_id: int, lock: dict | None = None) -> dict:
     """Render one shard (scenes_per_shard scenes x n_views views) and commit it; failures are recorded.
 
-    With the driver's ``lock`` the shard is committed only while that driver still holds the run:
-    a worker that outlives a killed driver leaves its shard uncommitted for the next driver to redo."""
+    The attempt writes under its own prefix (named by the lock's epoch and a random id) and becomes
+    the shard by its commit record. With the driver's ``lock`` it commits only while that driver
+    still holds the run: a worker that outlives a killed driver, on any node, leaves its attempt
+    uncommitted for the next driver to redo."""
     store = RunStore(settings.run_dir)
     state = store.shard_state(shard_id)
     if state.state == "committed":
@@ -211,12 +217,15 @@ def shard_task(settings: Settings, shard_id: int, lock: dict | None = None) -> d
     try:
         if shard_id in settings.fail_shards:
             raise InjectedFailure(f"shard {shard_id} failed on purpose (debug.fail_shards)")
+        if shard_id in settings.crash_shards:
+            os._exit(77)
+        attempt = f"{lock['epoch'] if lock else 0:08d}-{uuid.uuid4().hex[:12]}"
         targets, distractors, cache = _scene_inputs(settings)
         camera = settings.camera
         n_frames = settings.run.scenes_per_shard * camera.n_views
         writer = ShardWriter(store.location, shard_id, n_frames, camera.height, camera.width,
                              attrs={"seed": settings.seed}, codec=settings.storage.codec,
-                             clevel=settings.storage.clevel)
+                             clevel=settings.storage.clevel, attempt=attempt)
         timings: dict = {}
         for scene_index in range(settings.run.scenes_per_shard):
             rng = derive_rng(settings.seed, "scene", shard_id, scene_index)
@@ -227,8 +236,11 @@ def shard_task(settings: Settings, shard_id: int, lock: dict | None = None) -> d
         if lock is not None and not store.holds_lock(lock):
             return {"shard_id": shard_id, "status": "abandoned",
                     "error": "left uncommitted: its driver no longer holds the run (the next driver redoes it)"}
-        record = writer.commit(seed=settings.seed, timings=timings, extra={"pid": os.getpid()})
-        return {"shard_id": shard_id, "status": "committed", "n_frames": record["n_frames"],
+        try:
+            record = writer.commit(seed=settings.seed, timings=timings, extra={"pid": os.getpid()})
+        except FileExistsError:  # another attempt (a Ray retry racing an orphan) committed first
+            return {"shard_id": shard_id, "status": "skipped", "n_frames": 0, "record": store.shard_state(shard_id).record}
+        return {"shard_id": shard_id, "status": "committed", "n_frames": record["n_frames"], "record": digest(record),
                 "seconds": timings["total"], "write_seconds": record["timings"]["write"]}
     except Exception as exc:  # a deterministic failure: record it, let the other shards land
         store.record_failure(shard_id, f"{type(exc).__name__}: {exc}", traceback.format_exc(), time.perf_counter() - start)
@@ -256,10 +268,13 @@ def generate(settings: Settings, cluster: ClusterConfig) -> dict:
     except RunLocked as exc:
         raise JobFailed(str(exc)) from None
     last_beat = [time.time()]
+    committed: dict[int, ShardState] = {}
 
     def heartbeat():
-        if time.time() - last_beat[0] > 30:
+        if time.time() - last_beat[0] > HEARTBEAT_SECONDS:
             store.heartbeat(lock)
+            if committed:
+                store.write_index(list(committed.values()))
             last_beat[0] = time.time()
 
     try:
@@ -282,19 +297,24 @@ def generate(settings: Settings, cluster: ClusterConfig) -> dict:
                                      unit="variant chunk", heartbeat=heartbeat), "variant chunk")
             _report_failed_variants(store.location, [m.obj_id for m in loaded.models])
             states = store.shard_states()
+            committed.update({s.shard_id: s for s in states if s.state == "committed"})
             todo = [(settings_ref, s.shard_id, lock) for s in states if s.state != "committed"]
             skipped = len(states) - len(todo)
 
             def record_crash(result: dict) -> None:
-                if result["status"] == "failed" and "shard_id" not in result:  # the task never returned
+                if "record" in result:
+                    committed[result["shard_id"]] = ShardState(result["shard_id"], "committed", result["record"])
+                elif result["status"] == "failed" and "shard_id" not in result:  # the worker died, after its retries
                     store.record_failure(result["key"], result["error"], result["detail"], 0.0)
 
             outcome = workers.map(shard_task, todo, key=lambda a: a[1], desc="shards", unit="shard",
                                   on_result=record_crash, heartbeat=heartbeat)
     finally:
         store.release_lock(lock)
-    write_contact_sheet(store)
-    status = store.status()
+    states = store.shard_states()
+    store.write_index(states)
+    write_contact_sheet(store, states)
+    status = store.status(states)
     summary = {**status, "skipped_committed": skipped, "ran": len(outcome.results),
                "frames_this_run": outcome.frames, "seconds": outcome.seconds}
     return summary
@@ -307,7 +327,7 @@ def _require_all(outcome, unit: str) -> None:
         raise JobFailed(f"{len(outcome.failed)} {unit}(s) failed; no shard was started (re-run to retry):\n{lines}")
 
 
-def write_contact_sheet(store: RunStore, max_shards: int = 8) -> None:
+def write_contact_sheet(store: RunStore, states: list[ShardState], max_shards: int = 8) -> None:
     """``RUN/contact_sheet.png``: the first view of up to ``max_shards`` committed shards (rgb | instances | xyz)."""
     import cv2
 
@@ -316,7 +336,7 @@ def write_contact_sheet(store: RunStore, max_shards: int = 8) -> None:
     from storage.shards import ShardReader
 
     tiles, labels = [], []
-    for shard_id in store.committed_shards()[:max_shards]:
+    for shard_id in [s.shard_id for s in states if s.state == "committed"][:max_shards]:
         frame = ShardReader(store.location, shard_id).frame(0)
         xyz = frame.xyz
         valid = np.isin(frame.instance, [g.instance_id for g in frame.instances if g.is_target])

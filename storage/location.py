@@ -2,6 +2,14 @@
 
 A ``Location`` hands out zarr stores and small JSON records. Records are written atomically:
 locally by temp file + rename, on object stores by a single PUT (objects appear whole).
+``create_bytes`` writes only when nothing is there yet, atomically where the backend can
+(``O_EXCL``-style hard link locally; ``If-None-Match: *`` on S3 and S3-compatible stores that
+honour it, as AWS S3 and moto >= 5 do); elsewhere it falls back to check-then-write.
+
+Listings are never cached: the state a run keeps (commit and failure records, the driver
+lock) is written by processes on other machines, and fsspec's listing cache would go stale
+(``FileNotFoundError`` from ``du`` on a record that was listed but has gone, or a commit
+record that never shows up). Every listing is one request series against the store.
 """
 from __future__ import annotations
 
@@ -32,12 +40,37 @@ def write_atomic(path: str | Path, data: bytes) -> None:
         tmp.unlink(missing_ok=True)
 
 
+def _link_exclusive(path: Path, data: bytes) -> bool:
+    """Create local file ``path`` whole with ``data`` unless it exists: write a temp file, then
+    hard-link it to ``path`` (``link`` fails when ``path`` exists, like ``O_EXCL``, and readers
+    never see a partial file)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex}")
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.link(tmp, path)
+        return True
+    except FileExistsError:
+        return False
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def encode_json(value: Any) -> bytes:
+    return (json.dumps(value, indent=1, sort_keys=True) + "\n").encode()
+
+
 class Location:
     """A directory-like root; paths below it are '/'-separated relative strings."""
 
     def __init__(self, url: str):
         self.url = str(url)
-        self.fs, self.root = fsspec.core.url_to_fs(self.url)
+        protocol, _ = fsspec.core.split_protocol(self.url)
+        self.options = {} if protocol in (None, "file", "local") else {"use_listings_cache": False}
+        self.fs, self.root = fsspec.core.url_to_fs(self.url, **self.options)
         self.root = self.root.rstrip("/") or "/"
         self.is_local = isinstance(self.fs, LocalFileSystem)
 
@@ -61,12 +94,22 @@ class Location:
     def exists(self, relative: str) -> bool:
         return self.fs.exists(self.path(relative))
 
-    def listdir(self, relative: str = "") -> list[str]:
-        """Names (not paths) directly below ``relative``; empty when it does not exist."""
+    def listdir(self, relative: str = "", prefix: str = "") -> list[str]:
+        """Names (not paths) directly below ``relative`` that start with ``prefix``, sorted; empty
+        when it does not exist. One listing (on S3 filtered by the server: a prefix of 100 shard
+        names costs one request however many shards the run has)."""
         path = self.path(relative)
-        if not self.fs.exists(path):
+        try:
+            if self.is_local:
+                names = os.listdir(path)
+            elif prefix and self.fs.protocol in ("s3", ("s3", "s3a")):
+                names = [p.rstrip("/").rsplit("/", 1)[-1]
+                         for p in self.fs.find(path, maxdepth=1, withdirs=True, prefix=prefix)]
+            else:
+                names = [p.rstrip("/").rsplit("/", 1)[-1] for p in self.fs.ls(path, detail=False)]
+        except (FileNotFoundError, NotADirectoryError):
             return []
-        return sorted(p.rstrip("/").rsplit("/", 1)[-1] for p in self.fs.ls(path, detail=False))
+        return sorted(name for name in names if name.startswith(prefix) and name != path.rsplit("/", 1)[-1])
 
     def makedirs(self, relative: str = "") -> None:
         self.fs.makedirs(self.path(relative), exist_ok=True)
@@ -87,6 +130,26 @@ class Location:
         else:
             self.fs.pipe_file(path, data)
 
+    def create_bytes(self, relative: str, data: bytes) -> bool:
+        """Write a whole object only if nothing is at ``relative``; False when something was."""
+        path = self.path(relative)
+        if self.is_local:
+            return _link_exclusive(Path(path), data)
+        try:
+            self.fs.pipe_file(path, data, mode="create")
+        except FileExistsError:
+            return False
+        return True
+
+    def read_many(self, relatives: list[str]) -> dict[str, bytes]:
+        """The bytes of several objects, fetched concurrently on object stores (relative -> bytes)."""
+        if not relatives:
+            return {}
+        paths = {self.path(r): r for r in relatives}
+        if self.is_local:
+            return {r: Path(p).read_bytes() for p, r in paths.items()}
+        return {paths[p]: data for p, data in self.fs.cat(list(paths)).items()}
+
     def read_json(self, relative: str) -> Any:
         data = self.read_bytes(relative)
         try:
@@ -95,13 +158,18 @@ class Location:
             raise ValueError(f"{self.url_of(relative)}: invalid JSON ({exc})") from exc
 
     def write_json(self, relative: str, value: Any) -> None:
-        self.write_bytes(relative, (json.dumps(value, indent=1, sort_keys=True) + "\n").encode())
+        self.write_bytes(relative, encode_json(value))
+
+    def create_json(self, relative: str, value: Any) -> bool:
+        """``create_bytes`` of a JSON record: False when one is already there."""
+        return self.create_bytes(relative, encode_json(value))
 
     def zarr_store(self, relative: str, *, read_only: bool = False):
         """A zarr v3 store rooted at ``relative``."""
         if self.is_local:
             return zarr.storage.LocalStore(self.path(relative), read_only=read_only)
-        return zarr.storage.FsspecStore.from_url(self.url_of(relative), read_only=read_only)
+        return zarr.storage.FsspecStore.from_url(self.url_of(relative), read_only=read_only,
+                                                 storage_options=self.options)
 
     def size_of(self, relative: str) -> int:
         """Total bytes below ``relative`` (0 when missing)."""

@@ -6,6 +6,7 @@ live driver is refused by the lock; committed shards are those with a commit rec
 """
 from __future__ import annotations
 
+import concurrent.futures
 import hashlib
 import json
 import os
@@ -18,6 +19,8 @@ from storage import schema
 from storage.location import Location
 
 LOCK_STALE_SECONDS = 300.0  # a lock from another host without a heartbeat for this long is stale
+INDEX_BLOCK = 100  # shard records listed together: one S3 prefix, the first 4 of 6 digits of the shard name
+LIST_THREADS = 8  # prefix listings in flight
 
 
 class RunConfigMismatch(RuntimeError):
@@ -134,19 +137,37 @@ class RunStore:
         return manifest
 
     # -- driver lock ------------------------------------------------------------------------
+    # One lock file per driver session, ``driver/<epoch>.json``, created exclusively: the highest
+    # epoch holds the run. Taking over a dead driver's run creates the next epoch, which revokes
+    # every attempt of the old one at once (its workers check ``holds_lock`` before committing),
+    # on any host; two drivers racing for the same epoch cannot both create it.
+    def _epochs(self) -> list[int]:
+        return sorted(int(name.split(".")[0]) for name in self.location.listdir(schema.LOCKS)
+                      if name.endswith(".json") and name.split(".")[0].isdigit())
+
+    def _read_lock(self, epoch: int) -> dict | None:
+        try:
+            return self.location.read_json(schema.driver_lock(epoch))
+        except (FileNotFoundError, ValueError, OSError):
+            return None
+
     def acquire_lock(self) -> dict:
         """Take the driver lock, or raise ``RunLocked`` naming the live holder."""
-        me = {"host": socket.gethostname(), "pid": os.getpid(), "started": time.time(), "heartbeat": time.time()}
-        if self.location.exists(schema.LOCK):
-            try:
-                held = self.location.read_json(schema.LOCK)
-            except (ValueError, OSError):
-                held = None
-            if held and self._lock_live(held):
-                raise RunLocked(f"{self.url} is being run by pid {held['pid']} on {held['host']} "
-                                f"(since {time.ctime(held['started'])}); a second driver is refused. "
-                                f"If that process is gone, delete {self.location.url_of(schema.LOCK)}.")
-        self.location.write_json(schema.LOCK, me)
+        epochs = self._epochs()
+        held = self._read_lock(epochs[-1]) if epochs else None
+        if held and not held.get("released") and self._lock_live(held):
+            raise RunLocked(f"{self.url} is being run by pid {held['pid']} on {held['host']} "
+                            f"(since {time.ctime(held['started'])}); a second driver is refused. If that process "
+                            f"is gone, delete {self.location.url_of(schema.driver_lock(epochs[-1]))}.")
+        epoch = epochs[-1] + 1 if epochs else 1
+        now = time.time()
+        me = {"epoch": epoch, "host": socket.gethostname(), "pid": os.getpid(), "started": now, "heartbeat": now,
+              "released": False}
+        if not self.location.create_json(schema.driver_lock(epoch), me):
+            raise RunLocked(f"{self.url}: another driver took the run at the same moment (lock epoch {epoch}); "
+                            f"a second driver is refused.")
+        for old in epochs[:-1]:  # the previous epoch stays, for the record
+            self.location.remove(schema.driver_lock(old))
         return me
 
     def _lock_live(self, held: dict) -> bool:
@@ -155,49 +176,77 @@ class RunStore:
         return time.time() - float(held.get("heartbeat", 0)) < LOCK_STALE_SECONDS
 
     def holds_lock(self, lock: dict) -> bool:
-        """Whether the driver that took ``lock`` still holds it: the lock file names it and, on this
-        host, its process lives. A worker orphaned by a killed driver checks this before committing."""
-        try:
-            held = self.location.read_json(schema.LOCK)
-        except (FileNotFoundError, ValueError, OSError):
+        """Whether the driver that took ``lock`` still holds the run: no later epoch exists, its
+        lock is not released and its driver lives (same host: the pid; another host: a heartbeat
+        within ``LOCK_STALE_SECONDS``). A worker checks this before committing, so an orphan of a
+        killed driver commits nothing once a new driver has taken the run, on any node."""
+        epochs = self._epochs()
+        if not epochs or epochs[-1] != lock["epoch"]:
             return False
-        if any(held.get(key) != lock[key] for key in ("host", "pid", "started")):
+        held = self._read_lock(lock["epoch"])
+        if held is None or held.get("released") or held.get("started") != lock["started"]:
             return False
-        return lock["host"] != socket.gethostname() or pid_alive(int(lock["pid"]))
+        if held["host"] == socket.gethostname():
+            return pid_alive(int(held["pid"]))
+        return time.time() - float(held.get("heartbeat", 0)) < LOCK_STALE_SECONDS
 
     def heartbeat(self, lock: dict) -> None:
         lock["heartbeat"] = time.time()
-        self.location.write_json(schema.LOCK, lock)
+        self.location.write_json(schema.driver_lock(lock["epoch"]), lock)
 
     def release_lock(self, lock: dict) -> None:
-        try:
-            held = self.location.read_json(schema.LOCK)
-        except (FileNotFoundError, ValueError, OSError):
-            return
-        if held.get("pid") == lock["pid"] and held.get("host") == lock["host"]:
-            self.location.remove(schema.LOCK)
+        if self.holds_lock(lock):
+            self.location.write_json(schema.driver_lock(lock["epoch"]), {**lock, "released": True})
 
     # -- shard states -----------------------------------------------------------------------
     def shard_state(self, shard_id: int) -> ShardState:
+        """The state of one shard from its own records (two or three requests; a worker's check)."""
         if self.location.exists(schema.shard_commit(shard_id)):
-            return ShardState(shard_id, "committed", self.location.read_json(schema.shard_commit(shard_id)))
+            return ShardState(shard_id, "committed", digest(self.location.read_json(schema.shard_commit(shard_id))))
         if self.location.exists(schema.shard_failure(shard_id)):
             return ShardState(shard_id, "failed", self.location.read_json(schema.shard_failure(shard_id)))
         return ShardState(shard_id, "pending")
 
+    def _index(self) -> dict[int, dict]:
+        try:
+            return {int(k): v for k, v in self.location.read_json(schema.SHARD_INDEX)["shards"].items()}
+        except FileNotFoundError:
+            return {}
+
+    def _shard_names(self, shard_ids: list[int], n_shards: int) -> set[str]:
+        """Names in ``shards/`` of the records of ``shard_ids``: one listing per block of
+        ``INDEX_BLOCK`` shard names that holds any of them, or one listing of the whole folder
+        when that is fewer requests."""
+        blocks = sorted({shard_id // INDEX_BLOCK for shard_id in shard_ids})
+        if self.location.is_local or len(blocks) * INDEX_BLOCK * 4 > n_shards:
+            return set(self.location.listdir("shards"))
+        with concurrent.futures.ThreadPoolExecutor(LIST_THREADS) as pool:
+            listings = pool.map(lambda block: self.location.listdir("shards", prefix=f"{block:04d}"), blocks)
+            return {name for names in listings for name in names}
+
     def shard_states(self) -> list[ShardState]:
+        """Every planned shard's state. Committed shards come from the driver's index where it has
+        them (commit records are immutable: one attempt creates each, nothing rewrites it); only
+        the rest are listed, by prefix, and only their records read. A 20 000-shard run costs a
+        handful of requests, not one or two per shard."""
         n_shards = int(self.manifest()["plan"]["n_shards"])
-        names = set(self.location.listdir("shards"))
-        states = []
-        for shard_id in range(n_shards):
-            commit, failed = schema.shard_commit(shard_id), schema.shard_failure(shard_id)
-            if commit.rsplit("/", 1)[-1] in names:
-                states.append(ShardState(shard_id, "committed", self.location.read_json(commit)))
-            elif failed.rsplit("/", 1)[-1] in names:
-                states.append(ShardState(shard_id, "failed", self.location.read_json(failed)))
-            else:
-                states.append(ShardState(shard_id, "pending"))
-        return states
+        index = self._index()
+        rest = [shard_id for shard_id in range(n_shards) if shard_id not in index]
+        names = self._shard_names(rest, n_shards) if rest else set()
+        commits = [s for s in rest if schema.shard_commit(s).rsplit("/", 1)[-1] in names]
+        failures = [s for s in rest if s not in commits and schema.shard_failure(s).rsplit("/", 1)[-1] in names]
+        records = self.location.read_many([schema.shard_commit(s) for s in commits]
+                                          + [schema.shard_failure(s) for s in failures])
+        states = {s: ShardState(s, "committed", entry) for s, entry in index.items() if s < n_shards}
+        states.update({s: ShardState(s, "committed", digest(json.loads(records[schema.shard_commit(s)])))
+                       for s in commits})
+        states.update({s: ShardState(s, "failed", json.loads(records[schema.shard_failure(s)])) for s in failures})
+        return [states.get(s, ShardState(s, "pending")) for s in range(n_shards)]
+
+    def write_index(self, states: list[ShardState]) -> None:
+        """Record the digests of the committed ``states`` (the driver, now and then and at the end)."""
+        self.location.write_json(schema.SHARD_INDEX, {"shards": {str(s.shard_id): s.record for s in states
+                                                                 if s.state == "committed"}})
 
     def committed_shards(self) -> list[int]:
         return [s.shard_id for s in self.shard_states() if s.state == "committed"]
@@ -207,12 +256,17 @@ class RunStore:
             "shard_id": shard_id, "error": error, "traceback": traceback_text,
             "seconds": attempt_seconds, "when": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
 
-    def status(self) -> dict:
-        """Committed / failed / pending shards, frames, bytes and throughput so far."""
-        states = self.shard_states()
+    def status(self, states: list[ShardState] | None = None) -> dict:
+        """Committed / failed / pending shards, frames, bytes and throughput so far (of ``states``,
+        else read now)."""
+        states = self.shard_states() if states is None else states
         committed = [s for s in states if s.state == "committed"]
         frames = sum(int(s.record["n_frames"]) for s in committed)
-        seconds = sum(float(s.record.get("timings", {}).get("total", 0.0)) for s in committed)
+        seconds = sum(float(s.record["seconds"]) for s in committed)
+        if all("bytes" in s.record for s in committed):
+            size = sum(int(s.record["bytes"]) for s in committed)
+        else:  # a run made before commit records carried their size
+            size = self.location.size_of("shards")
         return {
             "run": self.url,
             "shards": len(states),
@@ -220,7 +274,15 @@ class RunStore:
             "failed": {s.shard_id: s.record.get("error", "") for s in states if s.state == "failed"},
             "pending": [s.shard_id for s in states if s.state == "pending"],
             "frames": frames,
-            "bytes": self.location.size_of("shards"),
+            "bytes": size,
             "task_seconds": seconds,
             "frames_per_task_second": frames / seconds if seconds else 0.0,
         }
+
+
+def digest(record: dict) -> dict:
+    """What a run keeps of a commit record in its index and shard states: identity, frame count,
+    checksums (export compares them), attempt, bytes and task seconds."""
+    out = {key: record[key] for key in ("shard_id", "n_frames", "checksums", "attempt", "bytes") if key in record}
+    out["seconds"] = float(record.get("timings", {}).get("total", record.get("seconds", 0.0)))
+    return out

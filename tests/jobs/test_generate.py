@@ -30,6 +30,12 @@ def forge(run_dir, *extra, check=None, wait=True):
     return result
 
 
+def shard_group(run_dir: Path, shard_id: int) -> zarr.Group:
+    """The committed attempt of a shard, found through its commit record."""
+    attempt = json.loads((run_dir / schema.shard_commit(shard_id)).read_text())["attempt"]
+    return zarr.open_group(str(run_dir / schema.shard_group(shard_id, attempt)), mode="r")
+
+
 def checksums(run_dir: Path) -> dict:
     out = {}
     for commit in sorted((run_dir / "shards").glob("*.commit.json")):
@@ -47,7 +53,7 @@ def reference(tmp_path_factory):
 def test_end_to_end_reads_back_with_plain_zarr(reference):
     run_dir, result = reference
     assert "2/2 shards committed" in result.stdout
-    group = zarr.open_group(str(run_dir / schema.shard_group(0)), mode="r")
+    group = shard_group(run_dir, 0)
     assert group.attrs["format_version"] == schema.FORMAT_VERSION
     assert group["rgb"].shape == (6, 120, 160, 3) and group["rgb"].chunks == (1, 120, 160, 3)
     depth = group["depth"][...]
@@ -111,17 +117,17 @@ def test_bad_value_stops_before_any_work(tmp_path):
 
 def test_second_driver_is_refused(reference):
     run_dir, _ = reference
-    lock = {"host": __import__("socket").gethostname(), "pid": None, "started": time.time(), "heartbeat": time.time()}
     holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    lock = {"epoch": 99, "host": __import__("socket").gethostname(), "pid": holder.pid, "started": time.time(),
+            "heartbeat": time.time(), "released": False}
     try:
-        lock["pid"] = holder.pid
-        (run_dir / schema.LOCK).write_text(json.dumps(lock))
+        (run_dir / schema.driver_lock(99)).write_text(json.dumps(lock))
         result = forge(run_dir, check=1)
         assert "second driver is refused" in result.stderr
     finally:
         holder.kill()
         holder.wait()
-        (run_dir / schema.LOCK).unlink(missing_ok=True)
+        (run_dir / schema.driver_lock(99)).unlink(missing_ok=True)
 
 
 def prepared_run(run_dir: Path, *overrides: str):
@@ -165,6 +171,6 @@ def test_variants_that_miss_the_quality_limits_are_not_placed(tmp_path, caplog):
     assert "2 of 2 variants missed the deformation limits (edge_strain_max)" in caplog.text
     assert "scenes place the canonical model" in caplog.text
     assert gen.shard_task(settings, 0)["status"] == "committed"
-    placed = zarr.open_group(str(tmp_path / "run" / schema.shard_group(0)), mode="r")["instances/variant_id"][...]
-    targets = zarr.open_group(str(tmp_path / "run" / schema.shard_group(0)), mode="r")["instances/is_target"][...]
+    group = shard_group(tmp_path / "run", 0)
+    placed, targets = group["instances/variant_id"][...], group["instances/is_target"][...]
     assert len(placed[targets]) > 0 and (placed[targets] == -1).all()

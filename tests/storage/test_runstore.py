@@ -1,10 +1,13 @@
 import os
+import socket
 import subprocess
 import sys
+import time
 
 import pytest
 
-from storage.runstore import RunConfigMismatch, RunLocked, RunStore, config_diff
+from storage import schema
+from storage.runstore import LOCK_STALE_SECONDS, RunConfigMismatch, RunLocked, RunStore, config_diff
 
 
 def test_config_drift_is_refused_with_the_keys_named(tmp_path):
@@ -39,17 +42,27 @@ def test_second_driver_refused_and_dead_lock_taken_over(tmp_path):
     store = RunStore(str(tmp_path))
     holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
     try:
-        store.location.write_json("driver.lock", {"host": os.uname().nodename, "pid": holder.pid,
-                                                  "started": 0.0, "heartbeat": 0.0})
+        store.location.write_json(schema.driver_lock(1), {"epoch": 1, "host": socket.gethostname(), "pid": holder.pid,
+                                                          "started": 0.0, "heartbeat": 0.0, "released": False})
         with pytest.raises(RunLocked, match=f"pid {holder.pid}"):
             store.acquire_lock()
     finally:
         holder.kill()
         holder.wait()
-    lock = store.acquire_lock()  # the holder died: its lock is stale
-    assert lock["pid"] == os.getpid()
+    lock = store.acquire_lock()  # the holder died: its lock is stale, the next epoch takes over
+    assert lock["pid"] == os.getpid() and lock["epoch"] == 2
     store.release_lock(lock)
-    assert not store.location.exists("driver.lock")
+    assert store.location.read_json(schema.driver_lock(2))["released"]
+    assert store.acquire_lock()["epoch"] == 3  # a released lock is free
+
+
+def test_lock_epoch_is_created_exclusively(tmp_path):
+    """Two drivers that both saw epoch 1 as the one to take: only one creates it."""
+    store = RunStore(str(tmp_path))
+    first = store.acquire_lock()
+    other = {**first, "pid": first["pid"] + 1}
+    assert not store.location.create_json(schema.driver_lock(1), other)
+    assert store.location.read_json(schema.driver_lock(1)) == first
 
 
 def test_lock_is_held_only_by_its_live_driver(tmp_path):
@@ -61,11 +74,25 @@ def test_lock_is_held_only_by_its_live_driver(tmp_path):
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
     orphaned = {**lock, "pid": dead.pid}
-    store.location.write_json("driver.lock", orphaned)
+    store.location.write_json(schema.driver_lock(lock["epoch"]), orphaned)
     assert not store.holds_lock(orphaned)  # its driver died: a worker must not commit for it
-    assert not store.holds_lock(lock)  # another driver's lock is in the file
-    store.location.remove("driver.lock")
-    assert not store.holds_lock(lock)
+    store.location.write_json(schema.driver_lock(lock["epoch"]), lock)
+    assert store.holds_lock(lock)
+
+
+def test_a_new_epoch_revokes_every_worker_of_the_old_one_on_any_host(tmp_path):
+    store = RunStore(str(tmp_path))
+    remote = {"epoch": 1, "host": "another-node", "pid": 1, "started": time.time(), "heartbeat": time.time(),
+              "released": False}
+    store.location.write_json(schema.driver_lock(1), remote)
+    assert store.holds_lock(remote)  # a live driver elsewhere: its heartbeat is fresh
+    store.location.write_json(schema.driver_lock(2), {**remote, "epoch": 2, "host": socket.gethostname(),
+                                                      "pid": os.getpid()})
+    assert not store.holds_lock(remote)  # a resuming driver took the run: the old attempts may not commit
+    stale = {**remote, "epoch": 3, "heartbeat": time.time() - 2 * LOCK_STALE_SECONDS}
+    store.location.write_json(schema.driver_lock(3), stale)
+    assert not store.holds_lock(stale)  # a driver elsewhere that stopped beating holds nothing
+    assert store.acquire_lock()["epoch"] == 4
 
 
 def test_status_counts_states(tmp_path):
@@ -76,3 +103,18 @@ def test_status_counts_states(tmp_path):
     status = store.status()
     assert status["committed"] == 1 and status["failed"] == {2: "ValueError: broken mesh"}
     assert status["pending"] == [1] and status["frames"] == 10 and status["frames_per_task_second"] == 5.0
+
+
+def test_index_answers_for_committed_shards_and_the_rest_is_listed(tmp_path):
+    store = RunStore(str(tmp_path))
+    store.create_or_check({"x": 1}, seed=0, plan={"n_shards": 4}, package_version="0")
+    for shard_id in (0, 1):
+        store.location.write_json(schema.shard_commit(shard_id), {"shard_id": shard_id, "n_frames": 5, "bytes": 100,
+                                                                  "checksums": {}, "timings": {"total": 1.0}})
+    store.write_index(store.shard_states())
+    store.location.write_json(schema.shard_commit(2), {"shard_id": 2, "n_frames": 5, "bytes": 50, "checksums": {},
+                                                       "timings": {"total": 1.0}})  # after the index
+    store.location.remove(schema.shard_commit(0))  # the index alone answers for indexed shards
+    status = store.status()
+    assert status["committed"] == 3 and status["pending"] == [3]
+    assert status["frames"] == 15 and status["bytes"] == 250 and status["task_seconds"] == 3.0
