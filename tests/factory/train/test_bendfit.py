@@ -1,0 +1,62 @@
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from factory.config import ConfigError
+from factory.deform import BendConfig, draw_chain
+from factory.train.bendfit import BendFitConfig, bent_points, fit_bend, object_chain_frame, vertex_errors_mm
+from factory.train.dataset import ObjectEntry
+from factory.train.synthetic import household_models
+
+K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+
+
+def bent_view(obj_id: int, seed: int):
+    """A household object bent by a drawn 6-bone chain, at a random pose 0.8 m away, its vertices projected."""
+    model = {m.obj_id: m for m in household_models()}[obj_id]
+    entry = ObjectEntry.from_model(model)
+    frame = object_chain_frame(entry.bbox_min, entry.bbox_size)
+    rng = np.random.default_rng(seed)
+    chain = draw_chain(BendConfig(n_bones=[6, 6], goal_deg=[-135, 135], limit_deg=[15, 30]), rng=rng)
+    true = bent_points(model.vertices, chain.deflections, frame, 1.0)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+    T[:3, 3] = [0.02, -0.01, 0.8]
+    image, _ = cv2.projectPoints(true, cv2.Rodrigues(T[:3, :3])[0], T[:3, 3], K, None)
+    _, rvec, tvec = cv2.solvePnP(model.vertices, image[:, 0], K, None, flags=cv2.SOLVEPNP_EPNP)
+    T_rigid = np.eye(4)
+    T_rigid[:3, :3], T_rigid[:3, 3] = cv2.Rodrigues(rvec)[0], tvec.ravel()
+    return model, frame, chain, true, T, image[:, 0], T_rigid
+
+
+@pytest.mark.parametrize("obj_id,seed", [(4, 0), (6, 1)])
+def test_true_coordinates_recover_the_variant_within_2_mm_per_vertex(obj_id, seed):
+    model, frame, chain, true, T, image, T_rigid = bent_view(obj_id, seed)
+    assert np.abs(np.degrees(chain.total)).max() > 80  # a strong bend
+    fit = fit_bend(model.vertices, image, K, frame, T_rigid, BendFitConfig(n_bones=6), rng=np.random.default_rng(0))
+    fitted = bent_points(model.vertices, fit.deflections, frame, 1.0)
+    assert vertex_errors_mm(fit.T_m2c, fitted, T, true).max() < 2.0
+    assert vertex_errors_mm(T_rigid, model.vertices, T, true).mean() > 30.0  # what a rigid pose leaves
+    assert np.degrees(np.abs(fit.deflections.sum(axis=0) - chain.total)).max() < 3.0
+    assert fit.rms_px < 0.1
+
+
+def test_robust_loss_ignores_outlying_correspondences():
+    model, frame, chain, true, T, image, T_rigid = bent_view(4, 2)
+    rng = np.random.default_rng(5)
+    wrong = rng.random(len(image)) < 0.15
+    noisy = image.copy()
+    noisy[wrong] += rng.uniform(-60, 60, (wrong.sum(), 2))
+    fit = fit_bend(model.vertices, noisy, K, frame, T_rigid, BendFitConfig(n_bones=6), rng=np.random.default_rng(0))
+    assert np.median(vertex_errors_mm(fit.T_m2c, bent_points(model.vertices, fit.deflections, frame, 1.0),
+                                      T, true)) < 2.0
+    plain = fit_bend(model.vertices, noisy, K, frame, T_rigid, BendFitConfig(n_bones=6, loss="linear"),
+                     rng=np.random.default_rng(0))
+    assert np.median(vertex_errors_mm(plain.T_m2c, bent_points(model.vertices, plain.deflections, frame, 1.0),
+                                      T, true)) > 2.0
+
+
+def test_config_errors_name_the_key():
+    with pytest.raises(ConfigError, match="loss"):
+        BendFitConfig(loss="l2")
