@@ -1,0 +1,166 @@
+"""forge-generate on a two-node Ray cluster into S3, all on this machine: a moto server on
+127.0.0.1 and two ``ray start`` nodes with token auth (Ray 2.60 refuses a second node without
+it). The driver is killed with SIGKILL mid-run and resumed; the export from s3:// passes
+forge-check-bop and the checksums equal a local run's. An orphaned worker of the killed driver
+commits nothing, and the commit rule is checked on the second node itself.
+
+Everything started here is stopped here, by its own process ids (``ray start --block`` in its
+own session: SIGTERM, then SIGKILL of that session's process group after a grace period).
+"""
+import json
+import os
+import secrets
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from storage import schema
+from storage.location import Location
+from storage.runstore import RunStore
+from tests.storage.moto_s3 import free_port, moto_server
+
+pytestmark = pytest.mark.slow
+
+BIN = Path(sys.executable).parent
+TINY = ["camera=small", "render=fast", "scene.n_targets=2", "scene.n_distractors=1", "objects.names=[pringles,teabox]",
+        "objects.distractors.n_random_urdfs=2", "objects.target_vertices=800", "run.n_shards=4",
+        "run.scenes_per_shard=1", "camera.n_views=2", "run.n_variants=2", "run.variant_chunk=1", "seed=5"]
+
+
+def stop_session(process: subprocess.Popen, grace: float = 15.0) -> None:
+    """Stop a process started with ``start_new_session=True`` and every process of its session:
+    SIGTERM to it, then SIGKILL to its process group (raylets ignore SIGTERM for a while)."""
+    if process.poll() is None:
+        process.send_signal(signal.SIGTERM)
+        try:
+            process.wait(grace)
+        except subprocess.TimeoutExpired:
+            pass
+    try:
+        os.killpg(process.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    process.wait()
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    """(ray address, environment for drivers) of a running two-node cluster that reaches the S3 server."""
+    tmp = tmp_path_factory.mktemp("ray")
+    started = []
+    with moto_server():
+        env = {**os.environ, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(32),
+               "RAY_USAGE_STATS_ENABLED": "0"}
+        port = free_port()
+        address = f"127.0.0.1:{port}"
+        common = ["--num-cpus=1", "--node-ip-address=127.0.0.1", "--block", "--disable-usage-stats"]
+        try:
+            started.append(subprocess.Popen(
+                [str(BIN / "ray"), "start", "--head", f"--port={port}", f"--temp-dir={tmp}", "--include-dashboard=false",
+                 *common], env=env, start_new_session=True, stdout=open(tmp / "head.log", "w"), stderr=subprocess.STDOUT))
+            wait_for_nodes(address, env, 1)
+            started.append(subprocess.Popen(
+                [str(BIN / "ray"), "start", f"--address={address}", *common], env=env, start_new_session=True,
+                stdout=open(tmp / "node.log", "w"), stderr=subprocess.STDOUT))
+            wait_for_nodes(address, env, 2)
+            yield address, env
+        finally:
+            for process in reversed(started):
+                stop_session(process)
+
+
+def wait_for_nodes(address: str, env: dict, n: int, timeout: float = 120.0) -> None:
+    code = (f"import ray, time\nray.init(address={address!r}, log_to_driver=False)\n"
+            f"while len([x for x in ray.nodes() if x['Alive']]) < {n}: time.sleep(0.2)")
+    deadline = time.time() + timeout
+    while subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, timeout=timeout).returncode:
+        if time.time() > deadline:
+            raise RuntimeError(f"the Ray cluster at {address} did not reach {n} node(s)")
+        time.sleep(1.0)
+
+
+def forge(*args, env, wait=True):
+    cmd = [sys.executable, "-m", "jobs.generate", *TINY, *args]
+    if not wait:
+        return subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+
+
+def commits(location: Location) -> dict:
+    """shard file name -> commit record, read from the store."""
+    names = [n for n in location.listdir("shards") if n.endswith(".commit.json")]
+    return {name: location.read_json(f"shards/{name}") for name in names}
+
+
+def test_kill_resume_export_on_two_nodes_over_s3(cluster, tmp_path):
+    address, env = cluster
+    local = forge(f"run_dir={tmp_path / 'local'}", "cluster.mode=serial", env=env)
+    assert local.returncode == 0, local.stderr
+    url = "s3://runs/cluster"
+    location = Location(url)
+    driver = forge(f"run_dir={url}", "cluster=ray", f"cluster.address={address}", env=env, wait=False)
+    try:
+        deadline = time.time() + 180
+        while not commits(location) and time.time() < deadline and driver.poll() is None:
+            time.sleep(0.2)
+        driver.send_signal(signal.SIGKILL)  # its workers on both nodes live on as orphans
+    finally:
+        driver.wait()
+    time.sleep(2.0)  # a commit that passed its check just before the kill has landed
+    at_kill = commits(location)
+    assert 1 <= len(at_kill) < 4, "the driver was not killed mid-run"
+
+    resumed = forge(f"run_dir={url}", "cluster=ray", f"cluster.address={address}", env=env)
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    assert f"({len(at_kill)} already were)" in resumed.stdout
+    final = commits(location)
+    late = {name for name, record in final.items() if record["attempt"].startswith(f"{1:08d}-")} - set(at_kill)
+    assert not late, f"orphans of the killed driver committed {late}"
+    theirs = {name: json.loads((tmp_path / "local" / "shards" / name).read_text())["checksums"] for name in final}
+    assert {name: record["checksums"] for name, record in final.items()} == theirs
+
+    out = tmp_path / "bop"
+    export = subprocess.run([sys.executable, "-m", "jobs.export_bop", f"run_dir={url}", f"out_dir={out}",
+                             "cluster.mode=serial"], env=env, capture_output=True, text=True, timeout=300)
+    assert export.returncode == 0 and "exported 4 scene(s)" in export.stdout, export.stdout + export.stderr
+    check = subprocess.run([str(BIN / "forge-check-bop"), str(out), "--quiet"], env=env, capture_output=True, text=True,
+                           timeout=300)
+    assert check.returncode == 0, check.stdout + check.stderr
+    status = subprocess.run([str(BIN / "forge-status"), url], env=env, capture_output=True, text=True, timeout=60)
+    assert status.returncode == 0 and "4/4 committed" in status.stdout, status.stdout + status.stderr
+
+
+def holds_lock_on_worker_node(address: str, env: dict, url: str, locks: list[dict]) -> list[bool]:
+    """``RunStore.holds_lock`` (the check a worker makes before committing) run on the non-head node."""
+    code = f"""
+import json, ray
+from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+from storage.runstore import RunStore
+ray.init(address={address!r}, log_to_driver=False)
+node = next(n["NodeID"] for n in ray.nodes() if n["Alive"] and "node:__internal_head__" not in n["Resources"])
+check = ray.remote(num_cpus=1, scheduling_strategy=NodeAffinitySchedulingStrategy(node, soft=False))(
+    lambda url, lock: RunStore(url).holds_lock(lock))
+print(json.dumps(ray.get([check.remote({url!r}, lock) for lock in json.loads({json.dumps(locks)!r})])))
+"""
+    result = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+def test_commit_rule_holds_on_the_other_node(cluster):
+    address, env = cluster
+    url = "s3://runs/rule"
+    store = RunStore(url)
+    dead_driver = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead_driver.wait()
+    old = store.acquire_lock()
+    old = {**old, "pid": dead_driver.pid}  # the driver of these attempts was killed
+    store.location.write_json(schema.driver_lock(old["epoch"]), old)
+    new = store.acquire_lock()  # the resuming driver (this process) takes the next epoch
+    assert holds_lock_on_worker_node(address, env, url, [old, new]) == [False, True]
+    store.release_lock(new)
+    assert holds_lock_on_worker_node(address, env, url, [new]) == [False]
