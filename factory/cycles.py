@@ -307,10 +307,10 @@ class CyclesRenderer:
             uv = mesh.uv_layers.new(name="uv")
             uv.data.foreach_set("uv", np.asarray(model.corner_uv, np.float32).ravel())
         elif model.vertex_colors is not None:
-            colors = mesh.color_attributes.new("color", "BYTE_COLOR", "POINT")
+            colors = mesh.color_attributes.new("albedo", "FLOAT_COLOR", "POINT")  # a layer named "color" reads grey
             rgba = np.ones((len(model.vertices), 4), np.float32)
-            rgba[:, :3] = np.asarray(model.vertex_colors, np.float32) / 255.0
-            colors.data.foreach_set("color_srgb", rgba.ravel())
+            rgba[:, :3] = srgb_to_linear(np.asarray(model.vertex_colors) / 255.0)
+            colors.data.foreach_set("color", rgba.ravel())
         if surface.smooth:
             mesh.shade_smooth()
         scenery = surface.instance_id == 0
@@ -342,7 +342,7 @@ class CyclesRenderer:
             color = texture.outputs["Color"]
         elif model.vertex_colors is not None:
             attribute = nodes.new("ShaderNodeVertexColor")
-            attribute.layer_name = "color"
+            attribute.layer_name = "albedo"
             color = attribute.outputs["Color"]
         else:
             base = np.full(3, 0.7) if surface.base_color is None else np.asarray(surface.base_color)
