@@ -1,12 +1,15 @@
-"""forge-generate at scale: 1 vs 2 workers on one workload, bytes per frame against BOP files,
-the share of shard time spent writing, memory of a worker over a long shard, driver overhead.
+"""forge-generate at the BOP'20 recipe (``scene=bop_pbr``, 25 views, 640 x 480): 1 vs 2 workers,
+where a shard's wall time goes by stage, the TinyRenderer baseline on a recipe scene, bytes
+per frame against BOP files, the share of shard time spent writing, memory of a worker over a
+long shard, driver overhead.
 
-Sizes: BENCH_GEN_VIEWS (default 10 views per scene) and BENCH_GEN_SHARDS (default 8 shards of
-1 scene; 640 x 480) and
+Sizes: BENCH_GEN_VIEWS (default 25 views per scene), BENCH_GEN_SHARDS (default 8 shards of
+1 scene), BENCH_GEN_VARIANTS (default 8 variants per object, as the recipe) and
 BENCH_MEMORY_FRAMES (default 1000 frames in one shard, render=fast, 3 targets + 2 distractors).
 """
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -18,9 +21,12 @@ from hydra import compose, initialize_config_dir
 
 from jobs.common import CONF_DIR
 
-VIEWS = int(os.environ.get("BENCH_GEN_VIEWS", "10"))
+VIEWS = int(os.environ.get("BENCH_GEN_VIEWS", "25"))
 SHARDS = int(os.environ.get("BENCH_GEN_SHARDS", "8"))
+VARIANTS = int(os.environ.get("BENCH_GEN_VARIANTS", "8"))
 MEMORY_FRAMES = int(os.environ.get("BENCH_MEMORY_FRAMES", "1000"))
+RECIPE = ("scene=bop_pbr", f"camera.n_views={VIEWS}")
+SCENE_STAGES = ("physics", "renderer", "views", "scene_other")  # per scene (factory.scene.make_scene)
 
 
 def settings_for(run_dir: str, *overrides: str):
@@ -31,12 +37,51 @@ def settings_for(run_dir: str, *overrides: str):
     return settings_from(cfg)
 
 
-def timed_run(run_dir: str, workers: int) -> dict:
+def timed_run(run_dir: str, workers: int, objects_from: str | None = None) -> dict:
+    """The recipe's shards on ``workers`` workers; ``objects_from``: a run whose prepared objects and
+    variants (the same seed and config: the same bytes) are copied in, so only shards are timed twice."""
     from jobs.generate import generate
 
-    settings, cluster = settings_for(run_dir, f"run.n_shards={SHARDS}", "run.scenes_per_shard=1", f"camera.n_views={VIEWS}",
-                                     "run.n_variants=2", "run.variant_chunk=2", f"cluster.num_cpus={workers}")
+    if objects_from is not None:
+        shutil.copytree(Path(objects_from) / "objects", Path(run_dir) / "objects")
+    settings, cluster = settings_for(run_dir, f"run.n_shards={SHARDS}", "run.scenes_per_shard=1", *RECIPE,
+                                     f"run.n_variants={VARIANTS}", f"cluster.num_cpus={workers}")
     return generate(settings, cluster)
+
+
+def stage_breakdown(records: list[dict], frames: int, wall: float, workers: int) -> list[str]:
+    """Lines: each stage's ms/frame and share of shard time, what no stage accounts for inside
+    shards (worker warm-up: loading inputs, kernels) and outside them (idle workers, driver)."""
+    totals: dict = {}
+    for record in records:
+        for key, value in record["timings"].items():
+            totals[key] = totals.get(key, 0.0) + value
+    shard_time = totals.pop("total")
+    busy = workers * wall
+    lines = [f"  where the time goes ({workers} workers x {wall:.1f} s = {busy:.1f} worker-s; ms/frame, % of that):"]
+    for key in sorted(totals, key=lambda k: (k not in SCENE_STAGES, -totals[k])):
+        lines.append(f"    {key:<12} {totals[key] / frames * 1000:7.1f}  {totals[key] / busy * 100:5.1f} %"
+                     + ("  (per scene)" if key in SCENE_STAGES else ""))
+    inside = shard_time - sum(totals.values())
+    outside = busy - shard_time
+    lines.append(f"    {'in shards, no stage (inputs, warm-up)':<12} {inside / frames * 1000:7.1f}  {inside / busy * 100:5.1f} %")
+    lines.append(f"    {'outside shards (idle, start, driver)':<12} {outside / frames * 1000:7.1f}  {outside / busy * 100:5.1f} %")
+    staged = sum(totals.values())
+    lines.append(f"  the stages alone predict {frames * workers / staged:.2f} frames/s on {workers} workers; "
+                 f"the run gave {frames / wall:.2f}")
+    return lines
+
+
+def tiny_renderer_baseline() -> str:
+    """Our full-GT frame against pybullet's TinyRenderer (depth + segmentation only) on one recipe scene."""
+    from benchmarks.bench_render import bench_scene, sources
+    from factory.objects.distractors import distractor_objects
+
+    recipe = settings_for("unused", *RECIPE)[0].scene
+    result = bench_scene(sources(), distractor_objects(n_random_urdfs=40), recipe.n_targets, recipe.n_distractors, seed=1)
+    return (f"  one recipe scene in this process ({recipe.n_targets} + {recipe.n_distractors}): full-GT frame "
+            f"{result['per_frame_ms']:.0f} ms vs pybullet TinyRenderer getCameraImage (depth + segmentation only) "
+            f"{result['tiny_ms']:.0f} ms -> {result['per_frame_ms'] / result['tiny_ms']:.2f}x")
 
 
 def folder_bytes(path: Path) -> int:
@@ -96,15 +141,18 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         one = timed_run(str(tmp / "one"), 1)
-        two = timed_run(str(tmp / "two"), 2)
+        two = timed_run(str(tmp / "two"), 2, objects_from=str(tmp / "one"))
         fps1 = one["frames_this_run"] / one["seconds"]
         fps2 = two["frames_this_run"] / two["seconds"]
-        print(f"\nshards stage, {two['frames_this_run']} frames at 640 x 480 ({VIEWS} views per scene, 7 + 6 objects):")
+        print(f"\nshards stage at the recipe ({' '.join(RECIPE)}), {SHARDS} shards of 1 scene, "
+              f"{two['frames_this_run']} frames at 640 x 480:")
         print(f"  1 worker: {fps1:.2f} frames/s   2 workers: {fps2:.2f} frames/s   scaling {fps2 / fps1:.2f}x (target >= 1.8x)")
         sums = {name: [json.loads((tmp / name / "shards" / f"{i:06d}.commit.json").read_text())["checksums"]
                        for i in range(SHARDS)] for name in ("one", "two")}
         print(f"  1-worker and 2-worker runs byte-identical (all array checksums): {sums['one'] == sums['two']}")
         records = [json.loads(p.read_text()) for p in (tmp / "two" / "shards").glob("*.commit.json")]
+        print("\n".join(stage_breakdown(records, two["frames_this_run"], two["seconds"], 2)))
+        print(tiny_renderer_baseline())
         write = sum(r["timings"]["write"] for r in records)
         total = sum(r["timings"]["total"] for r in records)
         print(f"  writing: {write / total * 100:.1f} % of shard time (target < 10 %); "
