@@ -103,6 +103,20 @@ def test_failed_shard_is_recorded_and_only_it_is_retried(reference, tmp_path):
     assert checksums(run_dir) == checksums(ref_dir)
 
 
+def test_worker_death_is_recorded_and_only_its_shard_is_retried(reference, tmp_path):
+    """A worker killed mid-shard (as by the OOM killer) through all its retries: the shard is
+    recorded as failed with the reason, the others commit, and a resume redoes only it."""
+    ref_dir, _ = reference
+    run_dir = tmp_path / "run"
+    result = forge(run_dir, "debug.crash_shards=[0]", "cluster.max_retries=1", check=1)
+    failure = json.loads((run_dir / schema.shard_failure(0)).read_text())
+    assert "WorkerCrashedError" in failure["error"] and "shard 0: WorkerCrashedError" in result.stderr
+    assert sorted(checksums(run_dir)) == [schema.shard_commit(1).split("/")[-1]]
+    result = forge(run_dir, check=0)
+    assert "(1 already were)" in result.stdout and not (run_dir / schema.shard_failure(0)).exists()
+    assert checksums(run_dir) == checksums(ref_dir)
+
+
 def test_config_drift_is_refused_with_the_keys(reference):
     run_dir, _ = reference
     result = forge(run_dir, "scene.n_distractors=0", check=1)
