@@ -1,8 +1,11 @@
 """``forge-preview out=PATH.png``: one scene on the embedded default, as a contact sheet.
 
 Columns per view: rgb | depth | instances | canonical xyz | visible masks. Variants are made
-in memory (no run store), so this is the quickest look at what a config produces.
+in memory (no run store), so this is the quickest look at what a config produces. With
+``render=cycles`` the two backends stand side by side: our renderer's RGB (with its shadow
+rays, which render=cycles switches off because it discards that RGB) next to Cycles'.
 """
+import dataclasses
 from dataclasses import dataclass, field
 
 import cv2
@@ -67,6 +70,10 @@ def main(cfg: DictConfig) -> None:
     scene = build_scene(sources, distractors, scene_cfg, camera, render, rng=derive_rng(cfg.seed, "scene", 0, 0))
     print(scene.drop_summary)
     scene.views = scene.views[: cfg.max_views]
+    cycles, scene.cycles = scene.cycles, None
+    if cycles is not None:
+        scene.renderer.cfg = dataclasses.replace(scene.renderer.cfg, shadows=True)
+    cycles_rng = derive_rng(cfg.seed, "preview-cycles", 0)
     ranges = {k: (np.asarray(p.xyz_vertices).min(0), np.ptp(p.xyz_vertices, axis=0))
               for k, p in enumerate(scene.objects, start=1) if p.xyz_vertices is not None}
     ids = list(range(1, len(scene.objects) + 1))
@@ -76,10 +83,14 @@ def main(cfg: DictConfig) -> None:
                                       total=len(scene.views), desc="views", unit="view")):
         panels = [frame.rgb, colorize_depth(frame.depth), colorize_instances(frame.instance),
                   colorize_xyz(frame.xyz, frame.instance, ranges), visible_overlay(frame.rgb, frame.visib_bits, ids)]
-        tiles += [cv2.resize(p, size, interpolation=cv2.INTER_AREA) for p in panels]
         seen = sum(g.visib_fract > 0 for g in frame.instances if g.is_target)
-        labels += [f"view {view} rgb", "depth", "instances", "xyz (canonical)", f"visible ({seen} targets)"]
-    write_png(cfg.out, contact_sheet(tiles, labels, columns=5))
+        names = [f"view {view} rgb", "depth", "instances", "xyz (canonical)", f"visible ({seen} targets)"]
+        if cycles is not None:
+            panels.insert(1, cycles.render(scene.K, frame.T_w2c, camera.width, camera.height, rng=cycles_rng))
+            names[0:1] = [f"view {view} rgb: ours", "rgb: cycles"]
+        tiles += [cv2.resize(p, size, interpolation=cv2.INTER_AREA) for p in panels]
+        labels += names
+    write_png(cfg.out, contact_sheet(tiles, labels, columns=len(names)))
     print(f"preview: {cfg.out}")
 
 
