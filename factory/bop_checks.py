@@ -257,3 +257,20 @@ def canonical_coordinates(scene: RayScene, canonical_vertices: np.ndarray, faces
     corners = np.asarray(canonical_vertices, np.float64)[np.asarray(faces)[hits.prim[ok]]]
     out[ok] = np.einsum("nk,nkc->nc", hits.barycentric()[ok].astype(np.float64), corners)
     return out
+
+
+def surface_normals(scene: RayScene, vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, R: np.ndarray,
+                    t: np.ndarray, ys: np.ndarray, xs: np.ndarray) -> np.ndarray:
+    """(N, 3) camera-frame unit face normals of the posed model at pixels (ys, xs), turned towards the
+    camera (``n . ray <= 0``); NaN on a miss. ``scene`` holds the model's mesh (``vertices`` (V, 3) mm,
+    ``faces`` (F, 3)) in its own frame; pose (R, t mm) maps it into the camera."""
+    origins, dirs = model_rays(K, R, t, ys, xs)
+    hits = scene.first_hits(origins, dirs)
+    out = np.full((len(ys), 3), np.nan)
+    ok = hits.hit
+    corners = np.asarray(vertices, np.float64)[np.asarray(faces)[hits.prim[ok]]]
+    normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
+    normal[np.einsum("nc,nc->n", normal, dirs[ok]) > 0] *= -1.0
+    out[ok] = normal @ np.asarray(R, np.float64).T
+    return out

@@ -150,11 +150,14 @@ class Channel:
     bop : its files in a BOP scene folder (None: not exported as files; the camera goes to
         scene_camera.json, the frame's scene and view to export_record.json).
     check : the check ``storage.bop`` runs on its files (a key of its checks; "" = none).
+    resolution : the largest difference between the decoded and the frame's value that the store's
+        encoding allows, in the field's unit (0: exact).
     to_store(value, FrameContext) / from_store(stored, FrameContext) : the frame's value -> the
         stored array, and back (None: stored as is).
-    to_bop(values, GtContext) / from_bop(coded, GtContext) : for ``coded`` files, decoded values
-        (h, w, c) of the gt's crop -> the 16-bit file values, and back to (values, has-value mask),
-        or None when the context lacks what decoding needs (an xyz map without normalisation).
+    to_bop(stored, GtContext) / from_bop(coded, GtContext) : for ``coded`` files, the stored values
+        (h, w, c) of the gt's crop -> the 16-bit file values, and the file values back to (decoded
+        values, has-value mask), or None when the context lacks what decoding needs (an xyz map
+        without normalisation).
     """
 
     name: str
@@ -166,6 +169,7 @@ class Channel:
     from_store: Optional[Callable] = None
     to_bop: Optional[Callable] = None
     from_bop: Optional[Callable] = None
+    resolution: float = 0.0
 
 
 def depth_to_stored(depth_m: np.ndarray, source: str) -> np.ndarray:
@@ -203,13 +207,37 @@ def decode_xyz(coded: np.ndarray, lo_mm: np.ndarray, size_mm: np.ndarray) -> tup
 
 
 
+NORMAL_LEVELS = 65534  # coded value = 1 + round(NORMAL_LEVELS * (n + 1) / 2), 0 = no value
+
+
+def encode_normal(normal: np.ndarray) -> np.ndarray:
+    """(..., 3) float unit normals -> uint16 file values ``1 + round(65534 * (n + 1) / 2)`` per
+    component (a step of 3.1e-5); an all-zero vector (no surface) -> 0."""
+    has = normal.any(axis=-1)
+    coded = np.rint((np.clip(normal, -1.0, 1.0).astype(np.float64) + 1.0) * (NORMAL_LEVELS / 2.0)) + 1.0
+    return np.where(has[..., None], coded, 0).astype(np.uint16)
+
+
+def decode_normal(coded: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse of ``encode_normal``: ((..., 3) float32 normals, unit to 3e-5; (...) bool where a value is)."""
+    has = coded.any(axis=-1)
+    normal = (coded.astype(np.float64) - 1.0) * (2.0 / NORMAL_LEVELS) - 1.0
+    return np.where(has[..., None], normal, 0.0).astype(np.float32), has
+
+
+def owned(stored: np.ndarray, gt: GtContext) -> np.ndarray:
+    """A crop of stored file values with the pixels the gt does not own set to 0."""
+    return np.where(gt.owner[..., None], stored, 0).astype(np.uint16)
+
+
 FRAME_CHANNELS = (
     Channel("rgb", "rgb", ArraySpec("uint8", ("H", "W", 3), "sRGB 0..255", True),
             BopFiles("rgb", "image", "rgb", 3), check="image"),
     Channel("depth", "depth", ArraySpec("uint16", ("H", "W"), "z-depth in 0.1 mm (x DEPTH_SCALE_MM = mm), 0 = no surface",
                                         True),
-            BopFiles("depth", "image", "depth"), check="depth", to_store=lambda depth, context: depth_to_stored(depth, context.where),
-            from_store=lambda stored, context: depth_from_stored(stored)),
+            BopFiles("depth", "image", "depth"), check="depth",
+            to_store=lambda depth, context: depth_to_stored(depth, context.where),
+            from_store=lambda stored, context: depth_from_stored(stored), resolution=0.5 * DEPTH_SCALE_MM / 1000.0),
     Channel("instance", "instance", ArraySpec("uint16", ("H", "W"), "0 = background, k = instance k of the scene", True)),
     Channel("xyz", "xyz", ArraySpec("float32", ("H", "W", 3),
                                     "canonical-model coordinates of the surface seen, metres; 0 off objects", True),
@@ -222,6 +250,12 @@ FRAME_CHANNELS = (
     Channel("visib_bits", "visib_bits", ArraySpec("uint64", ("H", "W"),
                                                   "bit k-1: instance k's visible pixels (BOP depth test)", True),
             BopFiles("mask_visib", "gt", "mask"), check="mask_visib"),
+    Channel("normal", "normal", ArraySpec("uint16", ("H", "W", 3), "camera-frame unit face normal of the object "
+                                          "surface seen, coded 1 + round(65534 (n + 1) / 2); 0 off objects", True),
+            BopFiles("normal", "gt", "coded", 3), check="normal",
+            to_store=lambda normal, context: encode_normal(normal),
+            from_store=lambda coded, context: decode_normal(coded)[0], to_bop=owned,
+            from_bop=lambda coded, gt: decode_normal(coded), resolution=1.0 / NORMAL_LEVELS),
     Channel("K", "K", ArraySpec("float64", (3, 3), "camera matrix, pixels", False)),
     Channel("T_w2c", "T_w2c", ArraySpec("float64", (4, 4), "world -> camera (OpenCV axes), metres", False)),
     Channel("scene_index", None, ArraySpec("int32", (), "scene of the shard this frame belongs to", False)),

@@ -1,6 +1,7 @@
 """BOP datasets: the layout and its records (``layout``), the export of a run (``export``), a reader
 (``reader``: ``open_bop``) and the checker (``check``: ``check_bop``). The names below are the
-package's public API; import them from ``storage.bop``.
+package's public API; import them from ``storage.bop``. Which arrays become which files is
+``storage.schema.FRAME_CHANNELS``'s ``bop`` entries.
 
 Rules: ``notes/bop-format.md`` (bop_toolkit's layout, JSON style, masks, gt_info definitions).
 What this module adds to the standard layout, all optional for readers of other datasets::
@@ -15,6 +16,7 @@ What this module adds to the standard layout, all optional for readers of other 
       train_pbr/<shard:06d>/              one scene folder per committed shard (scene id = shard id)
         rgb/ depth/ mask/ mask_visib/     as BOP
         xyz/{im:06d}_{gt:06d}.png         canonical coordinates of the surface seen, cropped to bbox_visib
+        normal/{im:06d}_{gt:06d}.png      camera-frame unit face normals of the surface seen, cropped likewise
         scene_camera.json scene_gt.json scene_gt_info.json scene_gt_coco.json
         export_record.json                completion marker and provenance (written last, see below)
 
@@ -27,6 +29,11 @@ xyz maps: ``xyz/{im}_{gt}.png`` is a 16-bit RGB PNG covering gt's ``bbox_visib``
 holds ``1 + round(65534 * (p_c - min_c) / size_c)`` for the canonical-model point p (mm) and
 the base object's ``xyz_normalisation`` (min, size); 0 means no value. Nothing is written for a
 gt with no visible pixel.
+
+Normal maps: ``normal/{im}_{gt}.png`` is a 16-bit RGB PNG over the same crop as the xyz map; at
+the pixels the instance owns, channel c holds ``1 + round(65534 * (n_c + 1) / 2)`` for the unit
+face normal n of the triangle seen, in the camera frame (OpenCV axes) and turned towards the
+camera (``n . K^-1 [u, v, 1] <= 0``); 0 means no value. ``bop.xyz=false`` leaves out both maps.
 
 Completion: a scene is written into ``DATASET/.partial/`` and renamed into the split folder
 when whole, with ``export_record.json`` written last inside it; a scene folder counts as done

@@ -33,6 +33,7 @@ class CheckLimits:
     silhouette_mismatch: float = 0.02  # (extra + missing pixels beyond a 1-px band) / mask area
     depth_median_mm: float = 1.0  # median |depth - model surface| at visible pixels
     xyz_median_mm: float = 0.5  # median |decoded xyz - canonical coordinates of the surface seen|
+    normal_median_deg: float = 1.0  # median angle between decoded normals and the posed model's face normals
     visib_hit_fraction: float = 0.95  # visible pixels whose ray must hit the model
     min_pixels: int = 20  # geometry checks skip gts with fewer visible pixels
     visib_fract_abs: float = 1e-6
@@ -549,6 +550,30 @@ class _Checker:
             self.fail(where, path, "xyz", f"median |xyz - canonical coordinates of the surface seen| {np.median(error):.2f} "
                                           f"mm over {int(hit.sum())} pixels (limit {self.limits.xyz_median_mm} mm)")
 
+    def normal_geometry(self, where, channel, path, coded, obj_id, bbox_visib, K, R, t) -> None:
+        """The decoded normal map against the face normals of the posed model (its own mesh) at each
+        pixel, in the camera frame and turned towards it: median angle under ``normal_median_deg``."""
+        if obj_id not in self.meshes:
+            return
+        values, has = channel.from_bop(coded, schema.GtContext(None))
+        ys, xs = np.nonzero(has)
+        if len(ys) < self.limits.min_pixels:
+            return
+        vertices, faces = self.meshes[obj_id]
+        x, y = bbox_visib[:2]
+        expected = bop_checks.surface_normals(self.models[obj_id][1], vertices, faces, K, R, t, ys + y, xs + x)
+        hit = np.isfinite(expected).all(axis=1)
+        if hit.sum() < self.limits.visib_hit_fraction * len(ys):
+            self.fail(where, path, "normal", f"only {int(hit.sum())} of {len(ys)} pixels with normals see the model of "
+                                             f"obj {obj_id} at this pose")
+            return
+        cosine = np.einsum("nc,nc->n", values[ys[hit], xs[hit]].astype(np.float64), expected[hit])
+        angle = np.degrees(np.median(np.arccos(np.clip(cosine, -1.0, 1.0))))
+        if angle > self.limits.normal_median_deg:
+            self.fail(where, path, "normal", f"median angle between the normals and the model's face normals "
+                                             f"{angle:.2f} deg over {int(hit.sum())} pixels (limit "
+                                             f"{self.limits.normal_median_deg} deg)")
+
     def check_info(self, where, info_path, folder, im_id, gt_id, info, full, seen, depth, shape) -> None:
         if not isinstance(info, dict):
             self.fail(where, info_path, "json", "entry must be an object")
@@ -637,7 +662,7 @@ class _Checker:
 # masks and checked against gt_info and the model's silhouette; coded files -> a method (where,
 # channel, path, coded, obj_id, bbox_visib, K, R, t) comparing them with the posed model.
 CHECKS = {"image": "image_pixels", "depth": "depth_pixels", "mask": "load_mask", "mask_visib": "load_mask",
-          "xyz": "xyz_geometry"}
+          "xyz": "xyz_geometry", "normal": "normal_geometry"}
 
 
 def check_bop(path, split: str = DEFAULT_SPLIT, *, geometry: bool = True, every: int = 1,

@@ -41,7 +41,7 @@ class BopExportConfig:
     split: str = DEFAULT_SPLIT
     rgb_format: str = "jpg"  # jpg (BOP's PBR splits) or png (lossless)
     jpeg_quality: int = 95
-    xyz: bool = True  # xyz/ coordinate maps and models/xyz_normalisation.json
+    xyz: bool = True  # the coded maps (xyz/ coordinates, normal/ normals) and models/xyz_normalisation.json
     coco: bool = True  # scene_gt_coco.json
     dataset_name: str = ""  # COCO supercategory / description; empty: the out_dir's folder name
 
@@ -51,10 +51,16 @@ class BopExportConfig:
         require_choice(self.rgb_format, "rgb_format", ["jpg", "png"])
         require(1 <= self.jpeg_quality <= 100, "jpeg_quality", f"must be in [1, 100], got {self.jpeg_quality}")
 
+    def channels(self) -> List[schema.Channel]:
+        """The channels written as files: every ``schema.BOP_CHANNELS`` entry, the coded maps
+        (xyz/, normal/) only with ``xyz``."""
+        return [c for c in schema.BOP_CHANNELS if self.xyz or c.bop.content != "coded"]
+
     def identity(self) -> dict:
-        """The options a dataset is made with (``export.json``); a re-export must use the same."""
+        """The options a dataset is made with (``export.json``); a re-export must use the same
+        (including the folders written, so a scene written before a channel existed is not mixed in)."""
         return {"split": self.split, "rgb_format": self.rgb_format, "jpeg_quality": int(self.jpeg_quality),
-                "xyz": bool(self.xyz), "coco": bool(self.coco)}
+                "xyz": bool(self.xyz), "coco": bool(self.coco), "folders": [c.bop.folder for c in self.channels()]}
 
 
 def scene_done(folder: Path, shard_record: dict) -> bool:
@@ -103,7 +109,7 @@ def export_shard(root: Path, reader, config: BopExportConfig, *, dataset_name: s
 
     Every channel of ``schema.BOP_CHANNELS`` is written: per-image files from the stored arrays
     (depth is the stored uint16 as is: 0.1 mm steps = BOP's PBR depth_scale), gt masks from the
-    stored bit planes, coded files (xyz/) by their channel's kernel; gt_info is the store's table
+    stored bit planes, coded files (xyz/, normal/) by their channel's kernel; gt_info is the store's table
     (computed once, at render time). The scene is assembled in ``root/.partial`` and renamed into
     place whole. ``normalisation``: base obj_id -> {"min", "size"} mm (``models/xyz_normalisation.json``),
     needed when ``config.xyz``.
@@ -113,7 +119,7 @@ def export_shard(root: Path, reader, config: BopExportConfig, *, dataset_name: s
     if config.xyz and normalisation is None:
         raise ValueError("export_shard: config.xyz needs the models' xyz normalisation (write the models first)")
     work = root / PARTIAL_DIR / f"{config.split}-{shard_id:06d}-{uuid.uuid4().hex[:12]}"
-    channels = [c for c in schema.BOP_CHANNELS if config.xyz or c.bop.content != "coded"]
+    channels = config.channels()
     for channel in channels:
         (work / channel.bop.folder).mkdir(parents=True, exist_ok=True)
     per_image = [c for c in channels if c.bop.per == "image"]
@@ -129,8 +135,6 @@ def export_shard(root: Path, reader, config: BopExportConfig, *, dataset_name: s
         height, width = stored["instance"].shape
         for channel in per_image:
             (work / bop_file_name(channel, im_id, ext=ext)).write_bytes(_image_file(channel, stored[channel.name], config))
-        decoded = {c.name: stored[c.name] if c.from_store is None else c.from_store(stored[c.name], schema.FrameContext(
-            f"shard {shard_id} frame {im_id}", stored["instance"])) for c in coded}
         gts = frame_targets(reader.instance_gts(im_id))
         if len(gts) > MAX_INSTANCES:
             raise ValueError(f"shard {shard_id} frame {im_id}: {len(gts)} targets exceed {MAX_INSTANCES}")
@@ -148,7 +152,7 @@ def export_shard(root: Path, reader, config: BopExportConfig, *, dataset_name: s
                 window = gt_window(g)
                 context = gt_context(stored["instance"][window] == g.instance_id, normalisation, g.obj_id)
                 for channel in coded:
-                    values = channel.to_bop(decoded[channel.name][window], context)
+                    values = channel.to_bop(stored[channel.name][window], context)
                     (work / bop_file_name(channel, im_id, gt_id)).write_bytes(encode_image(values, ".png"))
             full, seen = planes[silhouette.name], planes[visible.name]
             if config.coco and seen.any() and full.any():

@@ -9,7 +9,7 @@ import pytest
 
 from factory import bop_checks
 from factory.raycast import RayScene
-from storage import bop
+from storage import bop, schema
 from storage.images import decode_image, encode_image
 from storage.location import Location
 from storage.runstore import RunStore
@@ -403,3 +403,28 @@ def test_checker_flags_model_files(exported, tmp_path):
     assert "float32" in messages[("model 6", "model", "models/obj_000006.ply")]
     assert "disagree with the PLY's vertices" in messages[("model 3", "model", "models/models_info.json")]
     assert len(report.violations) == 2, "\n".join(map(str, report.violations))
+
+
+def test_normals_are_the_posed_models_face_normals_and_checked(exported, tmp_path):
+    """normal/ holds camera-frame unit face normals turned to the camera; tilted by 5 degrees they are flagged."""
+    from scipy.spatial.transform import Rotation
+
+    data = bop.open_bop(exported)
+    frame, gt = data.frame(0), data.instances(0)[0]
+    owned = frame.instance == gt.instance_id
+    normals = frame.normal[owned].astype(np.float64)
+    assert np.abs(np.linalg.norm(normals, axis=1) - 1).max() < 1e-4
+    assert (frame.normal[frame.instance == 0] == 0).all()
+    ys, xs = np.nonzero(owned)
+    rays = np.stack([xs, ys, np.ones_like(xs)], axis=1) @ np.linalg.inv(frame.K).T
+    assert (np.einsum("nc,nc->n", normals, rays) <= 0).all()  # towards the camera
+    root = copy_of(exported, tmp_path)
+    path = root / "train_pbr/000000/normal/000000_000000.png"
+    coded = decode_image(path.read_bytes(), str(path))
+    values, has = schema.decode_normal(coded)
+    tilted = values @ Rotation.from_euler("x", 5, degrees=True).as_matrix().T.astype(np.float32)
+    path.write_bytes(encode_image(np.where(has[..., None], schema.encode_normal(tilted), 0).astype(np.uint16), ".png"))
+    report = bop.check_bop(root)
+    assert [(v.where, v.check) for v in report.violations] == [("scene 000000 image 000000 gt 0", "normal")], \
+        "\n".join(map(str, report.violations))
+    assert "median angle" in report.violations[0].message

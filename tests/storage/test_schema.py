@@ -34,8 +34,8 @@ def exported(run, tmp_path_factory):
 
 def close(channel, back, value):
     """Decoded ``back`` equals the frame's ``value`` up to the channel's stored resolution."""
-    if channel.name == "depth":
-        return np.abs(back - value).max() <= 0.5 * schema.DEPTH_SCALE_MM / 1000.0 + 1e-7
+    if channel.resolution:
+        return back.shape == value.shape and np.abs(back - value).max() <= channel.resolution * (1 + 1e-3) + 1e-7
     return np.array_equal(back, value)
 
 
