@@ -1,5 +1,6 @@
 # forge-generate: objects -> variants -> physics-dropped scenes -> committed zarr shards.
 # Every group below is a typed schema (jobs/generate.py); a bad value stops the run before any work.
+# A sweep (-m key=a,b run_dir=R) puts each point in R/<swept keys>=<values> and records R/sweep.json.
 defaults:
   - generate_schema
   - hydra_quiet
@@ -19,10 +20,3 @@ run:
   scenes_per_shard: 2
   n_variants: 8
   variant_chunk: 4
-
-hydra:
-  job:
-    config:
-      override_dirname:
-        exclude_keys: [run_dir, cluster, cluster.mode, cluster.address, cluster.num_cpus, cluster.max_in_flight,
-                       debug.fail_shards]

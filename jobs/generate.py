@@ -12,6 +12,7 @@ import dataclasses
 import importlib.metadata
 import logging
 import os
+import sys
 import time
 import traceback
 import uuid
@@ -41,7 +42,8 @@ from storage.location import Location
 from storage.objects_store import (StoredObject, object_done, stored_object_ids, variant_chunk_done,
                                    write_canonical, write_variant_chunk)
 from storage.schema import CODECS, object_commit, use_codec_threads
-from storage.runstore import RunConfigMismatch, RunLocked, RunStore, ShardState, digest
+from storage.runstore import (RunConfigMismatch, RunLocked, RunStore, ShardState, digest, record_sweep,
+                              sweep_point_name)
 from storage.shards import ShardWriter
 
 log = logging.getLogger("poseforge.generate")
@@ -353,12 +355,39 @@ def write_contact_sheet(store: RunStore, states: list[ShardState], max_shards: i
         store.location.write_bytes("contact_sheet.png", encode_image(contact_sheet(tiles, labels, columns=3), ".png"))
 
 
+def _parsed(overrides: list[str]) -> list:
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    return OverridesParser.create().parse_overrides(overrides)
+
+
+def swept_values(argv: list[str]) -> dict[str, list[str]]:
+    """key -> its values, of the sweep overrides of a ``-m`` command line (``scene.n_targets=3,5``)."""
+    from hydra._internal.utils import get_args_parser
+
+    args, _ = get_args_parser().parse_known_args(argv)
+    return {o.get_key_element(): [str(v) for v in o.sweep_string_iterator()]
+            for o in _parsed(args.overrides) if o.is_sweep_override()}
+
+
+def point_name(sweep: dict[str, list[str]], task_overrides: list[str]) -> str:
+    """A sweep point's run directory name: its swept keys only (``scene.n_targets=3``), whatever
+    else the command line sets."""
+    values = {o.get_key_element(): o.get_value_element_as_str() for o in _parsed(task_overrides)}
+    return sweep_point_name({key: values[key] for key in sweep})
+
+
 @hydra.main(config_path=CONF_DIR, config_name="generate", version_base="1.3")
 @entry_point
 def main(cfg: DictConfig) -> None:
     settings, cluster = settings_from(cfg)
     if HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN:
-        point = HydraConfig.get().job.override_dirname or f"point{HydraConfig.get().job.num}"
+        sweep = swept_values(sys.argv[1:])
+        try:
+            record_sweep(settings.run_dir, sweep)
+        except ValueError as exc:
+            raise JobFailed(str(exc)) from None
+        point = point_name(sweep, list(HydraConfig.get().overrides.task))
         settings = dataclasses.replace(settings, run_dir=f"{settings.run_dir.rstrip('/')}/{point}")
     summary = generate(settings, cluster)
     print(f"run {summary['run']}: {summary['committed']}/{summary['shards']} shards committed "

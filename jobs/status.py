@@ -1,11 +1,15 @@
-"""``forge-status RUN``: committed / failed (with reasons) / pending shards, frames, bytes, throughput."""
+"""``forge-status RUN``: committed / failed (with reasons) / pending shards, frames, bytes, throughput.
+
+On a sweep root (``forge-generate -m ... run_dir=R``, which holds ``R/sweep.json``) one line per
+point and the sweep's total. Exit code 1 when a shard failed, 2 when RUN is neither.
+"""
 from __future__ import annotations
 
 import argparse
 import json
 import sys
 
-from storage.runstore import RunStore
+from storage.runstore import RunStore, read_sweep
 
 
 def format_status(status: dict) -> str:
@@ -23,14 +27,51 @@ def format_status(status: dict) -> str:
     return "\n".join(lines)
 
 
+def sweep_status(root: str, sweep: dict) -> dict:
+    """Per point (run directory name -> its status, or None before it started) and the totals."""
+    points = {}
+    for point in sweep["points"]:
+        store = RunStore(f"{root.rstrip('/')}/{point['run_dir']}")
+        points[point["run_dir"]] = store.status() if store.exists() else None
+    counts = [_counts(s) for s in points.values() if s is not None]
+    return {"sweep": root, "keys": sweep["keys"], "points": points,
+            "total": dict(zip(COUNTS, (sum(column) for column in zip(*counts)))) if counts else dict.fromkeys(COUNTS, 0)}
+
+
+COUNTS = ("committed", "shards", "failed", "pending", "frames", "bytes")
+
+
+def _counts(status: dict) -> tuple:
+    return (status["committed"], status["shards"], len(status["failed"]), len(status["pending"]), status["frames"],
+            status["bytes"])
+
+
+def format_sweep(status: dict) -> str:
+    width = max(len(name) for name in [*status["points"], "total"])
+    lines = [f"sweep {status['sweep']} over {', '.join(status['keys'])}: {len(status['points'])} points"]
+    rows = [(name, _counts(s) if s else None) for name, s in status["points"].items()]
+    for name, counts in rows + [("total", tuple(status["total"][key] for key in COUNTS))]:
+        if counts is None:
+            lines.append(f"  {name:<{width}}  not started")
+        else:
+            committed, shards, failed, pending, frames, size = counts
+            lines.append(f"  {name:<{width}}  {committed}/{shards} committed, {failed} failed, {pending} pending, "
+                         f"{frames} frames, {size / 1e6:.1f} MB")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="forge-status", description=__doc__)
     parser.add_argument("run", help="run directory (path or fsspec URL)")
     parser.add_argument("--json", action="store_true", help="print the status as JSON")
     args = parser.parse_args(argv)
-    store = RunStore(args.run)
     try:
-        status = store.status()
+        sweep = read_sweep(args.run)
+        if sweep is not None:
+            status = sweep_status(args.run, sweep)
+            print(json.dumps(status, indent=1) if args.json else format_sweep(status))
+            sys.exit(1 if status["total"]["failed"] else 0)
+        status = RunStore(args.run).status()
     except (FileNotFoundError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import hashlib
+import itertools
 import json
 import os
 import socket
@@ -278,6 +279,40 @@ class RunStore:
             "task_seconds": seconds,
             "frames_per_task_second": frames / seconds if seconds else 0.0,
         }
+
+
+SWEEP_JSON = "sweep.json"  # at a sweep's root: the swept keys and every point's run directory
+
+
+def sweep_point_name(values: dict[str, str]) -> str:
+    """The run directory of a sweep point, named by its swept keys: ``deform=light,scene.n_targets=3``."""
+    return ",".join(f"{key}={value}".replace("/", "_") for key, value in values.items())
+
+
+def record_sweep(root_url: str, swept: dict[str, list[str]]) -> dict:
+    """Write (or extend) ``ROOT/sweep.json`` for the sweep over ``swept`` (key -> values): its keys
+    and points (each point's values and run directory name). A sweep over other keys at the
+    same root is refused: its points would not be named alike."""
+    location = Location(root_url)
+    points = [dict(zip(swept, values)) for values in itertools.product(*swept.values())]
+    record = {"keys": list(swept), "points": [{"values": p, "run_dir": sweep_point_name(p)} for p in points]}
+    if location.exists(SWEEP_JSON):
+        old = location.read_json(SWEEP_JSON)
+        if old["keys"] != record["keys"]:
+            raise ValueError(f"{location.url_of(SWEEP_JSON)} is a sweep over {', '.join(old['keys'])}; this command "
+                             f"sweeps {', '.join(record['keys'])}. Use another run_dir.")
+        known = {p["run_dir"] for p in old["points"]}
+        record["points"] = old["points"] + [p for p in record["points"] if p["run_dir"] not in known]
+        if record == old:
+            return old
+    location.write_json(SWEEP_JSON, record)
+    return record
+
+
+def read_sweep(root_url: str) -> dict | None:
+    """``ROOT/sweep.json`` of a sweep root, None for anything else."""
+    location = Location(root_url)
+    return location.read_json(SWEEP_JSON) if location.exists(SWEEP_JSON) else None
 
 
 def digest(record: dict) -> dict:
