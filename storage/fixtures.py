@@ -113,3 +113,71 @@ def write_layout(path: str | Path, entries: list, comment: str = "") -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     header = "".join(f"# {line}\n" for line in comment.splitlines())
     path.write_text(header + yaml.safe_dump({"objects": entries}, sort_keys=False, default_flow_style=None))
+
+
+FIXTURE_JSON = "fixture.json"
+FIXTURE_STL = "fixture.stl"
+
+
+def fixture_folders(root: str | Path) -> list:
+    """The fixture folders under ``root``: ``root`` itself when it holds ``fixture.json``, else its
+    sub-folders that do (``forge-fixture``'s out_dir), sorted by name."""
+    root = Path(root)
+    if not root.is_dir():
+        raise ConfigError("fixtures", f"{root}: no such folder")
+    if (root / FIXTURE_JSON).is_file():
+        return [root]
+    found = sorted(p for p in root.iterdir() if (p / FIXTURE_JSON).is_file())
+    if not found:
+        raise ConfigError("fixtures", f"{root}: no fixture.json in it or in its sub-folders (made by forge-fixture)")
+    return found
+
+
+def read_fixture(folder: str | Path) -> dict:
+    """``fixture.json`` of a fixture folder, checked for what annotation needs: tags (family, id,
+    size_mm, T_frame_tag, T_tag_obj per object key) and objects (obj_id, name, T_frame_obj).
+    Errors name the file and the entry."""
+    path = Path(folder) / FIXTURE_JSON
+    try:
+        record = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError("fixtures", f"{path}: not found") from None
+    except json.JSONDecodeError as exc:
+        raise ConfigError("fixtures", f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(record, dict) or not str(record.get("format", "")).startswith("poseforge-fixture/"):
+        raise ConfigError("fixtures", f"{path}: not a poseforge fixture record (no 'format': 'poseforge-fixture/...')")
+    try:
+        objects = record["objects"]
+        keys = {str(o["obj_id"]) for o in objects} | {f"{o['obj_id']}#{k}" for k, o in enumerate(objects)}
+        for o in objects:
+            _matrix(o["T_frame_obj"], f"{path}: objects[{o.get('name')}].T_frame_obj")
+        if not record["tags"]:
+            raise ConfigError("fixtures", f"{path}: no tags")
+        for k, tag in enumerate(record["tags"]):
+            where = f"{path}: tags[{k}]"
+            if not (isinstance(tag["id"], int) and float(tag["size_mm"]) > 0):
+                raise ConfigError("fixtures", f"{where}: needs an integer 'id' and a positive 'size_mm'")
+            _matrix(tag["T_frame_tag"], f"{where}.T_frame_tag")
+            for key, T in tag["T_tag_obj"].items():
+                if key not in keys:
+                    raise ConfigError("fixtures", f"{where}.T_tag_obj: key '{key}' names no object of the fixture")
+                _matrix(T, f"{where}.T_tag_obj[{key}]")
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ConfigError("fixtures", f"{path}: malformed ({type(exc).__name__}: {exc})") from None
+    return record
+
+
+def _matrix(value, where: str) -> np.ndarray:
+    T = np.asarray(value, np.float64)
+    if T.shape != (4, 4) or not np.allclose(T[3], [0, 0, 0, 1]) or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6):
+        raise ConfigError("fixtures", f"{where}: not a 4 x 4 rigid transform")
+    return T
+
+
+def read_fixture_mesh(folder: str | Path) -> trimesh.Trimesh:
+    """The printed part (``fixture.stl``, mm) in metres, fixture frame."""
+    path = Path(folder) / FIXTURE_STL
+    if not path.is_file():
+        raise ConfigError("fixtures", f"{path}: not found")
+    mesh = trimesh.load(str(path), force="mesh", process=False)
+    return trimesh.Trimesh(np.asarray(mesh.vertices) * 1e-3, np.asarray(mesh.faces), process=False)

@@ -1,0 +1,270 @@
+"""``forge-annotate``: a recording of fixture scenes -> a BOP split with poses, masks and gt_info.
+
+    forge-annotate recording=REC fixtures=FIXDIR out_dir=BOP [split=test] [report=true]
+    forge-annotate ... tags.detector=opencv annotate.tag_size_mm=40 annotate.ignore_ids=[100]
+
+REC is a recording (``storage.recordings``: rgb/, camera.json, optional depth/, poses.json,
+phases.json); FIXDIR a ``forge-fixture`` out_dir (or one fixture folder). OUT gets camera.json,
+models/ (the fixtures' objects, mm) and OUT/<split>/<scene_id>/ with rgb/, depth/, mask/,
+mask_visib/, scene_camera.json, scene_gt.json, scene_gt_info.json and annotation.json (per
+frame: phase, view, tags seen, reprojection RMS, pose source; the fixtures' mean poses and
+spreads; frames that could not be annotated, with the reason). ``report=true`` adds
+OUT/accuracy.json and OUT/accuracy.png (the paper's Tables I and II; truth.json when present).
+
+Everything is read and checked before anything is written; OUT is built in a temporary folder
+beside it and renamed into place, so a failed run leaves nothing half written. Exit code 2 for
+bad input (a tag id no fixture declares, a fixture.json of another tag size, intrinsics of
+another image size, no fixture-on frame, poses.json shorter than the images, an existing OUT).
+"""
+import json
+import shutil
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import hydra
+import numpy as np
+from hydra.core.config_store import ConfigStore
+from omegaconf import DictConfig
+
+from factory.annotate import (AnnotateConfig, Body, FixtureSpec, accuracy, accuracy_plots, annotate, check_tag_sizes,
+                              check_tag_size_by_depth, depth_differences, render_gt, tag_depth_ratios)
+from factory.config import ConfigError
+from factory.fixtures.parts import mesh_sha256
+from factory.objects.household import HOUSEHOLD, build_household_object
+from factory.objects.loaders import load_mesh_file
+from factory.objects.model import ObjectModel
+from factory.objects.prepare import MeshError
+from factory.tags import DetectConfig, detect_tags
+from jobs.common import CONF_DIR, entry_point, log, stage_config
+from storage.bop import (camera_record, gt_info_record, gt_record, mask_png, model_entry, scene_dir, write_bop_json,
+                         write_camera, write_models)
+from storage.fixtures import fixture_folders, read_fixture, read_fixture_mesh
+from storage.images import encode_image, write_png
+from storage.location import write_atomic
+from storage.recordings import open_recording
+
+
+@dataclass
+class AnnotateJob:
+    recording: str = ""
+    fixtures: str = ""
+    out_dir: str = ""
+    split: str = "test"
+    scene_id: int = 0
+    report: bool = False
+    tags: DetectConfig = field(default_factory=DetectConfig)
+    annotate: AnnotateConfig = field(default_factory=AnnotateConfig)
+
+
+ConfigStore.instance().store(name="annotate_schema", node=AnnotateJob)
+
+
+@dataclass
+class LoadedFixture:
+    spec: FixtureSpec
+    models: dict  # object key -> ObjectModel (metres, object frame)
+    mesh: object  # trimesh of the printed part, metres, fixture frame
+
+
+def object_model(entry: dict, where: str) -> ObjectModel:
+    """The object a fixture was made for, rebuilt from its ``source`` (household:NAME or a mesh
+    file) and checked against the fixture's ``mesh_sha256``."""
+    source = str(entry.get("source", ""))
+    if source.startswith("household:"):
+        specs = {s.name: s for s in HOUSEHOLD}
+        name = source.split(":", 1)[1]
+        if name not in specs:
+            raise ConfigError("fixtures", f"{where}: '{name}' is not a household object")
+        model = build_household_object(specs[name])
+    else:
+        try:
+            model, _ = load_mesh_file(source, obj_id=int(entry["obj_id"]), name=str(entry["name"]))
+        except MeshError as exc:
+            raise ConfigError("fixtures", f"{where}: object model {source}: {exc}") from None
+    if entry.get("mesh_sha256") and mesh_sha256(model) != entry["mesh_sha256"]:
+        raise ConfigError("fixtures", f"{where}: the object model from {source} is not the one the fixture was made for "
+                                      "(mesh_sha256 differs)")
+    return model.with_id(int(entry["obj_id"]))
+
+
+def load_fixtures(root: str) -> list:
+    """Every fixture under ``root`` with its objects' models and printed mesh."""
+    if not root:
+        raise ConfigError("fixtures", "must be set: a forge-fixture out_dir or one fixture folder")
+    out = []
+    for folder in fixture_folders(root):
+        record = read_fixture(folder)
+        spec = FixtureSpec.from_record(folder.name, record)
+        models = {o.key: object_model(entry, f"{folder / 'fixture.json'}: objects[{k}]")
+                  for k, (o, entry) in enumerate(zip(spec.objects, record["objects"]))}
+        out.append(LoadedFixture(spec, models, read_fixture_mesh(folder)))
+    return out
+
+
+def _out_dir(path: str) -> Path:
+    if not path:
+        raise ConfigError("out_dir", "must be set: the BOP dataset folder to write")
+    out = Path(path)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise ConfigError("out_dir", f"{out} exists and is not empty: give a new folder")
+    return out
+
+
+def _bop_image_bytes(rec, index: int, image: np.ndarray, depth):
+    """(rgb name, rgb bytes, depth bytes or None) for the split: the recorded files as they are,
+    re-encoded (PNG) only when undistortion changed them."""
+    cam = rec.cameras[index]
+    distorted = cam.dist is not None and np.any(cam.dist)
+    src = rec.rgb_paths[index]
+    ext = ".jpg" if src.suffix.lower() in (".jpg", ".jpeg") and not distorted else ".png"
+    rgb = src.read_bytes() if not distorted and src.suffix.lower() in (".jpg", ".jpeg", ".png") else encode_image(image, ext)
+    depth_bytes = None
+    if depth is not None:
+        units = np.round(depth.astype(np.float64) * 1000.0 / cam.depth_scale).astype(np.uint16)
+        depth_bytes = rec.depth_paths[index].read_bytes() if not distorted else encode_image(units, ".png")
+    return ext, rgb, depth_bytes
+
+
+def run_annotation(cfg: AnnotateJob) -> dict:
+    """The whole job on a typed config; returns the summary figures (and accuracy report)."""
+    out = _out_dir(cfg.out_dir)
+    fixtures = load_fixtures(cfg.fixtures)
+    specs = [f.spec for f in fixtures]
+    check_tag_sizes(specs, cfg.annotate)
+    if not cfg.recording:
+        raise ConfigError("recording", "must be set: the recording folder (rgb/, camera.json, ...)")
+    rec = open_recording(cfg.recording)
+    n = len(rec.frames)
+    images, depths, detections, unreadable = [], [], [], {}
+    for i in range(n):
+        try:
+            image = rec.image(i)
+        except (ValueError, FileNotFoundError) as exc:
+            unreadable[i] = f"unreadable image: {exc}"
+            images.append(None)
+            depths.append(None)
+            detections.append([])
+            continue
+        images.append(image)
+        depths.append(rec.depth(i))
+        detections.append(detect_tags(image, cfg=cfg.tags))
+    usable = [i for i in range(n) if i not in unreadable]
+    result = annotate([detections[i] for i in usable], specs, [rec.cameras[i].K for i in usable], cfg.annotate,
+                      T_base_cam=None if rec.T_base_cam is None else [rec.T_base_cam[i] for i in usable],
+                      phases=None if rec.phases is None else [rec.phases[i] for i in usable])
+    ratios = []
+    for j, i in enumerate(usable):
+        if depths[i] is not None and result.phases[j] == "fixture_on":
+            ratios += tag_depth_ratios(result.frame_poses[j], specs, depths[i], rec.cameras[i].K)
+    check_tag_size_by_depth(ratios, [s.name for s in specs], cfg.annotate)
+
+    objects = [(k, o) for k, f in enumerate(fixtures) for o in f.spec.objects]
+    tmp = out.with_name(f".{out.name}.partial-{uuid.uuid4().hex[:8]}")
+    scene = scene_dir(tmp, cfg.split, cfg.scene_id)
+    scene_camera, scene_gt, scene_gt_info, frames_record, depth_diffs = {}, {}, {}, {}, []
+    try:
+        for j, i in enumerate(usable):
+            cam = rec.cameras[i]
+            T_cam = result.T_cam_obj[j]
+            bodies = [Body(fixtures[k].models[o.key].vertices, fixtures[k].models[o.key].faces, T_cam[o.key]) for k, o in objects]
+            on = result.phases[j] in ("fixture_on", "reattached")
+            occluders = []
+            if on:
+                for k, f in enumerate(fixtures):
+                    T_cam_frame = np.linalg.inv(rec.T_base_cam[i]) @ result.fixtures[k].T_base_frame \
+                        if rec.T_base_cam is not None else result.fixtures[k].T_base_frame
+                    occluders.append(Body(np.asarray(f.mesh.vertices), np.asarray(f.mesh.faces), T_cam_frame))
+            gt = render_gt(bodies, occluders, [o.obj_id for _, o in objects], cam.K, cam.width, cam.height,
+                           captured=depths[i], delta=cfg.annotate.visib_delta_mm * 1e-3)
+            depth_diffs.append(depth_differences(gt, [o.key for _, o in objects], depths[i]) if depths[i] is not None else None)
+            ext, rgb_bytes, depth_bytes = _bop_image_bytes(rec, i, images[i], depths[i])
+            write_atomic(scene / "rgb" / f"{i:06d}{ext}", rgb_bytes)
+            if depth_bytes is not None:
+                write_atomic(scene / "depth" / f"{i:06d}.png", depth_bytes)
+            for g, (full, seen) in enumerate(zip(gt.masks, gt.visible)):
+                write_atomic(scene / "mask" / f"{i:06d}_{g:06d}.png", mask_png(full))
+                write_atomic(scene / "mask_visib" / f"{i:06d}_{g:06d}.png", mask_png(seen))
+            record = camera_record(cam.K, np.linalg.inv(rec.T_base_cam[i]) if rec.T_base_cam is not None else np.eye(4),
+                                   cam.depth_scale)
+            if rec.T_base_cam is None:
+                del record["cam_R_w2c"], record["cam_t_w2c"]
+            scene_camera[i] = record
+            scene_gt[i] = [gt_record(o.obj_id, T_cam[o.key]) for _, o in objects]
+            scene_gt_info[i] = [gt_info_record(x) for x in gt.instances]
+            frames_record[str(i)] = _frame_record(rec.frames[i], result, j, specs, [o.key for _, o in objects])
+        write_bop_json(scene / "scene_camera.json", scene_camera)
+        write_bop_json(scene / "scene_gt.json", scene_gt)
+        write_bop_json(scene / "scene_gt_info.json", scene_gt_info)
+        annotation = {"recording": str(rec.root), "pose_source": result.source, "frames": frames_record,
+                      "not_annotated": [{"im_id": i, "frame": rec.frames[i], "reason": r} for i, r in sorted(unreadable.items())],
+                      "fixtures": [{"name": r.spec.name, "T_base_frame": r.T_base_frame.tolist(),
+                                    "spread_mm": r.spread_mm, "spread_deg": r.spread_deg,
+                                    "frames_used": [rec.frames[usable[j]] for j in r.frames_used],
+                                    "frames_rejected": [rec.frames[usable[j]] for j in r.frames_rejected]}
+                                   for r in result.fixtures]}
+        write_atomic(scene / "annotation.json", (json.dumps(annotation, indent=1) + "\n").encode())
+        canonical = {}
+        for k, o in objects:
+            canonical.setdefault(o.obj_id, fixtures[k].models[o.key])
+        write_models(tmp, canonical, None, [model_entry(obj_id, -1, m.name) for obj_id, m in canonical.items()], xyz=False)
+        cam0 = rec.cameras[usable[0]]
+        write_camera(tmp, cam0.K, cam0.width, cam0.height, cam0.depth_scale)
+        report = None
+        if cfg.report:
+            truth = [None if rec.truth is None else rec.truth[i] for i in usable]
+            report, samples = accuracy(result, depth_diffs, truth, cfg.annotate)
+            write_atomic(tmp / "accuracy.json", (json.dumps(report, indent=1) + "\n").encode())
+            write_png(tmp / "accuracy.png", accuracy_plots(samples, cfg.annotate.depth_outlier_mm))
+        if out.exists():
+            out.rmdir()
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return {"annotation": result, "report": report, "frames": len(usable), "not_annotated": unreadable}
+
+
+def _frame_record(stem: str, result, j: int, specs, keys) -> dict:
+    tags = {}
+    for k, fp in result.frame_poses[j].items():
+        tags[specs[k].name] = {"ids": list(fp.joint.inliers), "outlier_ids": list(fp.joint.outliers),
+                               "rms_px": round(fp.joint.rms, 4), "ambiguous": fp.joint.ambiguous,
+                               "used_for_mean": fp.used}
+    return {"frame": stem, "phase": result.phases[j], "view": result.views[j], "tags": tags,
+            "pose_source": result.source, "objects": keys}
+
+
+def summary(result: dict) -> str:
+    a = result["annotation"]
+    lines = [f"{result['frames']} frame(s) annotated ({a.source} poses), {len(result['not_annotated'])} not annotated"]
+    for r in a.fixtures:
+        lines.append(f"  {r.spec.name}: mean over {len(r.frames_used)} fixture-on frame(s), spread {r.spread_mm:.3f} mm / "
+                     f"{r.spread_deg:.3f} deg, {len(r.frames_rejected)} rejected")
+    for i, reason in sorted(result["not_annotated"].items()):
+        lines.append(f"  not annotated: frame {i}: {reason}")
+    report = result["report"]
+    if report:
+        d = report["depth"]
+        if d["mean_mm"] is not None:
+            lines.append(f"  depth (captured - rendered): mean {d['mean_mm']:.2f} mm, std {d['std_mm']:.2f}, "
+                         f"mean |d| {d['mean_abs_mm']:.2f}, median |d| {d['median_abs_mm']:.2f}, {d['outliers']} outliers")
+        for key in ("detection", "removal", "truth"):
+            if key in report and report[key]["translation_mm"] is not None:
+                lines.append(f"  {key}: {report[key]['translation_mm']:.3f} mm, {report[key]['rotation_deg']:.3f} deg")
+    return "\n".join(lines)
+
+
+@hydra.main(config_path=CONF_DIR, config_name="annotate", version_base="1.3")
+@entry_point
+def main(cfg: DictConfig) -> None:
+    job = AnnotateJob(recording=cfg.recording, fixtures=cfg.fixtures, out_dir=cfg.out_dir, split=cfg.split,
+                      scene_id=int(cfg.scene_id), report=bool(cfg.report), tags=stage_config(cfg, "tags", DetectConfig),
+                      annotate=stage_config(cfg, "annotate", AnnotateConfig))
+    result = run_annotation(job)
+    print(summary(result))
+    log.info("BOP split written to %s", Path(job.out_dir) / job.split)
+
+
+if __name__ == "__main__":
+    main()
