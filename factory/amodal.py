@@ -12,7 +12,7 @@ import numba
 import numpy as np
 
 from factory.gt import ray_length, visible
-from factory.raster import Z_CLIP, project_vertices, raster_faces
+from factory.raster import project_vertices, raster_faces
 
 
 @numba.njit(cache=True)
@@ -26,16 +26,16 @@ def object_depth(vertices, faces, T_m2c, K, width, height, face_offset):
     plus the nearest face's index, -1 where uncovered; x_lo, y_lo); the box is empty (0, 0)
     when the object projects outside the canvas.
     """
-    cam, us, vs, izs = project_vertices(vertices, T_m2c, K)
+    pix = project_vertices(vertices, T_m2c, K)
     x_lo, y_lo, x_hi, y_hi = -width, -height, 2 * width - 1, 2 * height - 1
-    if cam.shape[0] > 0 and cam[:, 2].min() >= Z_CLIP:
-        x_lo, y_lo = max(x_lo, int(np.floor(us.min())) - 1), max(y_lo, int(np.floor(vs.min())) - 1)
-        x_hi, y_hi = min(x_hi, int(np.ceil(us.max())) + 1), min(y_hi, int(np.ceil(vs.max())) + 1)
+    if pix.shape[0] > 0 and pix[:, 2].min() > 0.0:  # every vertex in front of the near plane
+        x_lo, y_lo = max(x_lo, int(np.floor(pix[:, 0].min())) - 1), max(y_lo, int(np.floor(pix[:, 1].min())) - 1)
+        x_hi, y_hi = min(x_hi, int(np.ceil(pix[:, 0].max())) + 1), min(y_hi, int(np.ceil(pix[:, 1].max())) + 1)
     shape = (max(y_hi - y_lo + 1, 0), max(x_hi - x_lo + 1, 0))
     zbuf = np.full(shape, np.inf)
     face = np.full(shape, -1, np.int32)
     if zbuf.size > 0:
-        raster_faces(cam, us, vs, izs, faces, K, x_lo, y_lo, zbuf, face, face_offset)
+        raster_faces(vertices, T_m2c, pix, faces, K, x_lo, y_lo, zbuf, face, face_offset)
     return zbuf, face, x_lo, y_lo
 
 

@@ -17,35 +17,45 @@ Z_CLIP = 1e-5  # metres: the near plane; nothing closer is seen by a pixel ray
 
 @numba.njit(cache=True)
 def project_vertices(vertices, T_m2c, K):
-    """Camera-frame vertices (V, 3) float64, their pixel coordinates us, vs (V,) and 1/z (V,),
-    0 for vertices behind ``Z_CLIP`` (their us, vs are then meaningless)."""
+    """(V, 3) float64 per vertex: pixel coordinates u, v and 1/z in the camera frame; 1/z is 0
+    for vertices behind ``Z_CLIP`` (their u, v are then meaningless)."""
     n_vertices = vertices.shape[0]
-    cam = np.empty((n_vertices, 3))
-    us, vs, izs = np.empty(n_vertices), np.empty(n_vertices), np.empty(n_vertices)
+    pix = np.empty((n_vertices, 3))
     for i in range(n_vertices):
-        for c in range(3):
-            cam[i, c] = T_m2c[c, 0] * vertices[i, 0] + T_m2c[c, 1] * vertices[i, 1] + T_m2c[c, 2] * vertices[i, 2] + T_m2c[c, 3]
-        x, y, z = cam[i, 0], cam[i, 1], cam[i, 2]
-        izs[i] = 1.0 / z if z >= Z_CLIP else 0.0
-        us[i], vs[i] = _project(K, x, y, izs[i])
-    return cam, us, vs, izs
+        x, y, z = _to_camera(vertices, i, T_m2c)
+        iz = 1.0 / z if z >= Z_CLIP else 0.0
+        pix[i, 0], pix[i, 1] = _project(K, x, y, iz)
+        pix[i, 2] = iz
+    return pix
 
 
 @numba.njit(cache=True)
-def raster_faces(cam, us, vs, izs, faces, K, x_lo, y_lo, zbuf, face_id, face_offset):
+def raster_faces(vertices, T_m2c, pix, faces, K, x_lo, y_lo, zbuf, face_id, face_offset):
     """Z-buffer every face into ``zbuf`` / ``face_id`` (box_h, box_w), whose pixel (0, 0) is
-    image pixel (x_lo, y_lo); ``face_id`` gets ``face_offset + f`` where face f is nearest."""
+    image pixel (x_lo, y_lo); ``face_id`` gets ``face_offset + f`` where face f is nearest.
+    ``pix`` is ``project_vertices(vertices, T_m2c, K)``; faces crossing the near plane are
+    clipped in the camera frame."""
     clipped = np.empty((4, 3))
+    corners = np.empty((3, 3))
     for f in range(faces.shape[0]):
         a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
-        front = (izs[a] > 0.0) + (izs[b] > 0.0) + (izs[c] > 0.0)
+        front = (pix[a, 2] > 0.0) + (pix[b, 2] > 0.0) + (pix[c, 2] > 0.0)
         if front == 3:
-            _raster(us[a], vs[a], izs[a], us[b], vs[b], izs[b], us[c], vs[c], izs[c], x_lo, y_lo, zbuf, face_id,
-                    face_offset + f)
+            _raster(pix[a, 0], pix[a, 1], pix[a, 2], pix[b, 0], pix[b, 1], pix[b, 2], pix[c, 0], pix[c, 1], pix[c, 2],
+                    x_lo, y_lo, zbuf, face_id, face_offset + f)
         elif front > 0:
-            n = _clip(cam[a], cam[b], cam[c], clipped)
+            for k in range(3):
+                corners[k, 0], corners[k, 1], corners[k, 2] = _to_camera(vertices, faces[f, k], T_m2c)
+            n = _clip(corners[0], corners[1], corners[2], clipped)
             for t in range(n - 2):
                 _raster_camera(clipped[0], clipped[t + 1], clipped[t + 2], K, x_lo, y_lo, zbuf, face_id, face_offset + f)
+
+
+@numba.njit(cache=True, inline="always")
+def _to_camera(vertices, i, T):
+    x, y, z = vertices[i, 0], vertices[i, 1], vertices[i, 2]
+    return (T[0, 0] * x + T[0, 1] * y + T[0, 2] * z + T[0, 3], T[1, 0] * x + T[1, 1] * y + T[1, 2] * z + T[1, 3],
+            T[2, 0] * x + T[2, 1] * y + T[2, 2] * z + T[2, 3])
 
 
 @numba.njit(cache=True)

@@ -198,8 +198,8 @@ class SceneRenderer:
                 raster.composite(*part, zbuf, face)
                 parts.append(part)
             elif not embree:
-                raster.raster_faces(*raster.project_vertices(placed.vertices_model, T_m2c, K), placed.faces, K, 0, 0,
-                                    zbuf, face, offset)
+                pix = raster.project_vertices(placed.vertices_model, T_m2c, K)
+                raster.raster_faces(placed.vertices_model, T_m2c, pix, placed.faces, K, 0, 0, zbuf, face, offset)
         if embree:
             return self._cast(eye, dirs), parts
         hits = raster.resolve_hits(face.reshape(-1), zbuf.reshape(-1), self.tables.face_start, self.tables.faces,

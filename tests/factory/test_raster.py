@@ -38,7 +38,7 @@ def test_compositing_parts_equals_drawing_them_into_one_buffer():
     one_z, one_face = np.full((H, W), np.inf), np.full((H, W), -1, np.int32)
     merged_z, merged_face = one_z.copy(), one_face.copy()
     for (vertices, faces, T), offset in zip(parts, offsets):
-        raster.raster_faces(*raster.project_vertices(vertices, T, K), faces, K, 0, 0, one_z, one_face, offset)
+        raster.raster_faces(vertices, T, raster.project_vertices(vertices, T, K), faces, K, 0, 0, one_z, one_face, offset)
         raster.composite(*object_depth(vertices, faces, T, K, W, H, offset), merged_z, merged_face)
     assert (one_face >= offsets[1]).sum() > 100 and ((one_face >= 0) & (one_face < offsets[1])).sum() > 100
     assert np.array_equal(one_z, merged_z) and np.array_equal(one_face, merged_face)
