@@ -37,7 +37,7 @@ from factory.train.model import Pix2PoseNet, count_parameters
 from factory.train.plots import box_plot, qualitative_panel, stack_rows
 from jobs.common import CONF_DIR, JobFailed, entry_point, stage_config
 from jobs.eval import image_ground_truths
-from jobs.train_data import open_frame_source
+from jobs.train_data import open_frame_source, variant_shapes
 from storage.bop import bop_obj_id
 from storage.bop_results import write_results, write_targets
 from storage.images import write_png
@@ -49,7 +49,7 @@ log = logging.getLogger("poseforge.train")
 THESIS_REFERENCE = {"median_te_mm": 100.0, "median_re_deg": 125.0, "coord_err_255": [80.0, 90.0]}
 
 # Keys that may change between a run and its resumption without changing the training curve.
-RESUMABLE_KEYS = ("optim.epochs", "optim.num_workers", "eval", "pnp")
+RESUMABLE_KEYS = ("optim.epochs", "optim.num_workers", "eval", "pnp", "bend")
 
 
 @dataclass
@@ -205,7 +205,7 @@ def evaluate_model(model, source: FrameSource, dataset: CropDataset, loader, con
     """(metrics, records, samples, estimates, targets) of ``model`` on ``dataset``'s crops:
     ``summarize``'s per-crop figures plus ``bop`` (``bop_scores``) and top-level ar_mssd, ar_mspd."""
     records, samples = evaluate_poses(model, loader, source.objects, config.pnp, device, seed=config.seed,
-                                      n_samples=config.eval.n_panels)
+                                      n_samples=config.eval.n_panels, shapes=variant_shapes(source), bend=config.bend)
     metrics = summarize(records, names)
     estimates, gts, targets, bop_objects = bop_evaluation(source, dataset, records)
     metrics["bop"] = bop_scores(estimates, gts, targets, bop_objects, {i: e.name for i, e in bop_objects.items()})

@@ -10,16 +10,23 @@ Both readers return an object satisfying ``factory.train.dataset.FrameSource``. 
 without xyz maps (annotated recordings, other datasets) gets its coordinate targets ray-cast
 from its models at the GT poses (``factory.train.coordinates.RenderedCoordinates``).
 """
+import functools
 import logging
+from collections.abc import Callable
 from pathlib import Path
+from typing import Optional
+
+import numpy as np
 
 
 from factory.config import ConfigError
+from factory.train.bendfit import VariantShape
 from factory.train.coordinates import RenderedCoordinates
 from factory.train.dataset import FrameSource
 from factory.train.synthetic import parse_spec
-from storage.bop import DEFAULT_SPLIT, BopDataset, open_bop, read_models_tables, read_ply_mesh
-from storage.shards import open_run
+from storage.bop import DEFAULT_SPLIT, BopDataset, bop_obj_id, open_bop, read_models_tables, read_ply_mesh
+from storage.objects_store import StoredObject
+from storage.shards import RunFrames, open_run
 
 SYNTHETIC = "synthetic:"
 
@@ -75,3 +82,33 @@ def open_frame_source(path: str, split: str = DEFAULT_SPLIT) -> FrameSource:
         return open_run(path) if (p / "run.json").is_file() else with_coordinates(open_bop(path, split))
     except (FileNotFoundError, ValueError) as exc:
         raise ConfigError("data", str(exc)) from None
+
+
+def variant_shapes(source: FrameSource) -> Optional[Callable[[int, int], Optional[VariantShape]]]:
+    """(obj_id, variant_id) -> the variant's ``VariantShape`` (None for a canonical instance), for
+    the bend fit's scores: a run's objects store (with the chain's summed bend from its variant
+    stats) or a BOP folder's variant models; None for a source without variants."""
+    inner = source.source if isinstance(source, RenderedCoordinates) else source
+    if isinstance(inner, RunFrames):
+        @functools.lru_cache(maxsize=None)
+        def stored(obj_id: int) -> tuple[StoredObject, list]:
+            obj = StoredObject(inner.location, obj_id)
+            return obj, obj.variant_stats()
+
+        def from_run(obj_id: int, variant_id: int) -> VariantShape:
+            obj, stats = stored(obj_id)
+            total = stats[variant_id].get("bend_deg") if variant_id < len(stats) else None
+            return VariantShape(obj.variant_vertices(-1), obj.variant_vertices(variant_id),
+                                None if total is None else np.asarray(total, np.float64))
+
+        lookup = from_run
+    elif isinstance(inner, BopDataset):
+        def from_bop(obj_id: int, variant_id: int) -> VariantShape:
+            ply = lambda i: read_ply_mesh(inner.root / "models" / f"obj_{i:06d}.ply")[0] / 1000.0  # noqa: E731
+            return VariantShape(ply(bop_obj_id(obj_id, -1)), ply(bop_obj_id(obj_id, variant_id)))
+
+        lookup = from_bop
+    else:
+        return None
+    cached = functools.lru_cache(maxsize=64)(lookup)
+    return lambda obj_id, variant_id: None if variant_id < 0 else cached(int(obj_id), int(variant_id))

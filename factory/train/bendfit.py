@@ -12,6 +12,7 @@ model frame (the canonical frame, bent) into the camera.
 """
 from dataclasses import dataclass
 from types import SimpleNamespace
+from typing import Optional
 
 import cv2
 import numpy as np
@@ -19,6 +20,7 @@ from scipy.optimize import least_squares
 
 from factory.config import require, require_choice
 from factory.deform import AXES, BoneChain, ChainFrame, bend_vertices, chain_frame
+from factory.train.metrics import rotation_error_deg, translation_error_mm
 
 
 @dataclass
@@ -28,7 +30,8 @@ class BendFitConfig:
     5-14).  smoothing, axis : as ``factory.deform.BendConfig`` (must match the generator's).
     loss, f_scale_px : the robust loss on pixel residuals and its inlier scale.
     prior_deg : standard deviation of the prior on each deflection.  max_points : a seeded
-    subsample of the correspondences is fitted.  max_nfev : function evaluations."""
+    subsample of the correspondences is fitted.  max_nfev : function evaluations.
+    max_crops : at most this many deformed test crops are fitted (in order; 0 = all)."""
 
     enabled: bool = True
     n_bones: int = 6
@@ -39,6 +42,7 @@ class BendFitConfig:
     prior_deg: float = 30.0
     max_points: int = 200
     max_nfev: int = 60
+    max_crops: int = 100
 
     def __post_init__(self):
         require(1 <= self.n_bones <= 64, "n_bones", f"{self.n_bones} is outside 1..64")
@@ -49,6 +53,7 @@ class BendFitConfig:
         require(self.prior_deg > 0, "prior_deg", f"{self.prior_deg} must be > 0")
         require(self.max_points >= 8, "max_points", f"{self.max_points} must be >= 8")
         require(self.max_nfev >= 1, "max_nfev", f"{self.max_nfev} must be >= 1")
+        require(self.max_crops >= 0, "max_crops", f"{self.max_crops} must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -130,3 +135,30 @@ def vertex_errors_mm(T_est: np.ndarray, est_vertices: np.ndarray, T_gt: np.ndarr
     est = np.asarray(est_vertices) @ np.asarray(T_est)[:3, :3].T + np.asarray(T_est)[:3, 3]
     gt = np.asarray(true_vertices) @ np.asarray(T_gt)[:3, :3].T + np.asarray(T_gt)[:3, 3]
     return np.linalg.norm(est - gt, axis=1) * 1000.0
+
+
+@dataclass(frozen=True, eq=False)
+class VariantShape:
+    """The truth a bend fit is scored against: ``canonical`` (V, 3) and ``vertices`` (V, 3) of the
+    variant (metres, corresponding rows), and its chain's summed bend per axis (2,) degrees
+    where the source records it (else None)."""
+
+    canonical: np.ndarray
+    vertices: np.ndarray
+    total_deg: Optional[np.ndarray] = None
+
+
+def bend_record(model_pts: np.ndarray, image_pts: np.ndarray, K: np.ndarray, frame: ChainFrame, T_init: np.ndarray,
+                T_gt: np.ndarray, shape: VariantShape, config: BendFitConfig, *, rng: np.random.Generator) -> dict:
+    """Fit one deformed instance and score it: te_mm, re_deg of the fitted pose; vertex_mm, the
+    median per-vertex error (camera frame) of the fitted bent model against the true variant,
+    and rigid_vertex_mm, the same for the canonical model at ``T_init``; total_err_deg, the
+    largest per-axis error of the fitted chain's summed bend (None without ``total_deg``)."""
+    fit = fit_bend(model_pts, image_pts, K, frame, T_init, config, rng=rng)
+    fitted = bent_points(shape.canonical, fit.deflections, frame, config.smoothing)
+    total = np.degrees(fit.deflections.sum(axis=0))
+    return {"te_mm": translation_error_mm(fit.T_m2c, T_gt), "re_deg": rotation_error_deg(fit.T_m2c, T_gt),
+            "vertex_mm": float(np.median(vertex_errors_mm(fit.T_m2c, fitted, T_gt, shape.vertices))),
+            "rigid_vertex_mm": float(np.median(vertex_errors_mm(T_init, shape.canonical, T_gt, shape.vertices))),
+            "total_err_deg": None if shape.total_deg is None else float(np.abs(total - shape.total_deg).max()),
+            "rms_px": fit.rms_px}

@@ -14,12 +14,14 @@ import torch
 
 from factory.config import require
 from factory.train.augment import AugmentConfig
+from factory.train.bendfit import BendFitConfig, VariantShape, bend_record, object_chain_frame
 from factory.train.crops import CropConfig
 from factory.train.dataset import ObjectEntry, SplitConfig
 from factory.train.losses import LossConfig, pix2pose_loss
 from factory.train.metrics import coordinate_error_255, pose_record
 from factory.train.model import ModelConfig
-from factory.train.pose import PnPConfig, pose_from_prediction, translation_from_site
+from factory.train.pose import PnPConfig, correspondences, pose_from_prediction, translation_from_site
+from factory.rng import derive_rng
 
 
 @dataclass
@@ -69,6 +71,7 @@ class TrainConfig:
     """Everything the training stage takes (``conf/train.yaml``'s ``train:`` key).
 
     cache : keep the plain crops in memory (extracted once, before training).
+    bend : the bend fit of deformed test crops (evaluation only).
     """
 
     seed: int = 0
@@ -81,6 +84,7 @@ class TrainConfig:
     split: SplitConfig = field(default_factory=SplitConfig)
     pnp: PnPConfig = field(default_factory=PnPConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    bend: BendFitConfig = field(default_factory=BendFitConfig)
 
     def __post_init__(self):
         require(self.seed >= 0, "seed", f"{self.seed} must be >= 0")
@@ -138,7 +142,9 @@ def evaluate_losses(model: torch.nn.Module, loader, loss_config: LossConfig, dev
 
 @torch.no_grad()
 def evaluate_poses(model: torch.nn.Module, loader, objects: Mapping[int, ObjectEntry], pnp: PnPConfig,
-                   device: torch.device, *, seed: int = 0, n_samples: int = 0) -> tuple[list[dict], list[dict]]:
+                   device: torch.device, *, seed: int = 0, n_samples: int = 0,
+                   shapes: Optional[Callable[[int, int], Optional[VariantShape]]] = None,
+                   bend: BendFitConfig = BendFitConfig()) -> tuple[list[dict], list[dict]]:
     """Per-crop records (obj_id, variant_id, item, pose errors, T_est (4x4 nested list, metres, or
     None), n_inliers, coord_err (3,) in 0-255; with a
     translation head the pose takes its translation from the SITE and ``pnp_te_mm`` /
@@ -146,8 +152,13 @@ def evaluate_poses(model: torch.nn.Module, loader, objects: Mapping[int, ObjectE
     ``n_samples`` evenly spread samples (numpy rgb, pred/gt xyz, masks, record) for panels.
 
     The RANSAC of crop ``item`` is seeded with (seed, item), so results do not depend on
-    batching.
+    batching. With ``shapes`` ((obj_id, variant_id) -> the variant's ``VariantShape``, or None)
+    the first ``bend.max_crops`` deformed crops also get ``bend`` (``bend_record`` of the
+    bone-chain fit to the predicted coordinates, started from the estimated pose, when there is
+    one) and ``bend_oracle`` (the fit to the true coordinates, started from the rigid PnP pose
+    of those: the best the bend model can do; its rigid_vertex_mm is that rigid pose's).
     """
+    n_bent = 0
     model.eval()
     records, samples = [], []
     total = len(loader.dataset) if hasattr(loader, "dataset") else 0
@@ -177,6 +188,19 @@ def evaluate_poses(model: torch.nn.Module, loader, objects: Mapping[int, ObjectE
                 T_est[:3, 3] = translation_from_site(site[k], K, A, xyz.shape[1], entry.diameter)
             rec = pose_record(T_est, T_gt, entry)
             rec.update(pnp_only)
+            shape = shapes(obj_id, int(batch["variant_id"][k])) if shapes is not None and bend.enabled else None
+            if shape is not None and (bend.max_crops == 0 or n_bent < bend.max_crops):
+                n_bent += 1
+                frame = object_chain_frame(entry.bbox_min, entry.bbox_size, bend.axis)
+                oracle = pose_from_prediction(gt_xyz, gt_mask, A, K, entry.bbox_min, entry.bbox_size, config=pnp,
+                                              seed=seed * 1_000_003 + item)
+                for key, start, (coords, fg, conf) in (("bend", T_est, (xyz[k], mask[k], err[k])),
+                                                       ("bend_oracle", oracle.T_m2c, (gt_xyz, gt_mask, None))):
+                    pts, img, _ = correspondences(coords, fg, A, entry.bbox_min, entry.bbox_size, error=conf,
+                                                  config=pnp)
+                    if start is not None and len(pts) >= pnp.min_points:
+                        rec[key] = bend_record(pts, img, K, frame, start, T_gt, shape, bend,
+                                               rng=derive_rng(seed, "bend-fit", item))
             rec.update(obj_id=obj_id, variant_id=int(batch["variant_id"][k]), item=item, reason=est.reason,
                        n_inliers=est.n_inliers, T_est=None if T_est is None else T_est.tolist(),
                        coord_err=coordinate_error_255(xyz[k], gt_xyz, gt_mask, batch["sym_A"][k].numpy(),

@@ -123,6 +123,9 @@ def _stats(values: Iterable[float]) -> dict:
             "min": float(v.min()), "max": float(v.max())}
 
 
+BEND_KEYS = ("te_mm", "re_deg", "vertex_mm", "rigid_vertex_mm", "total_err_deg")
+
+
 def _group(records: Sequence[dict]) -> dict:
     n = len(records)
     found = [r for r in records if r["found"]]
@@ -136,7 +139,9 @@ def _group(records: Sequence[dict]) -> dict:
         "add_mm": _stats(r["add_mm"] for r in found),
         "coord_err_255": {ch: _stats(coord[:, k]) for k, ch in enumerate("RGB")} | {"RGB": _stats(coord.mean(axis=1))},
     } | ({f"pnp_{key}": _stats(r[f"pnp_{key}"] for r in found if f"pnp_{key}" in r) for key in ("te_mm", "add_mm")}
-         if any("pnp_te_mm" in r for r in found) else {})
+         if any("pnp_te_mm" in r for r in found) else {}) | {
+        fit: {key: _stats(r[fit][key] for r in records if fit in r and r[fit][key] is not None) for key in BEND_KEYS}
+        for fit in ("bend", "bend_oracle") if any(fit in r for r in records)}
 
 
 def summarize(records: Sequence[dict], names: Optional[dict] = None) -> dict:
@@ -146,7 +151,9 @@ def summarize(records: Sequence[dict], names: Optional[dict] = None) -> dict:
 
     Top-level ``median_te_mm`` / ``median_re_deg`` repeat the overall medians (None when no
     pose was found at all). Records with PnP's own translation (``pnp_te_mm``, from a model
-    whose translation comes from the SITE head) add ``pnp_te_mm`` / ``pnp_add_mm`` statistics.
+    whose translation comes from the SITE head) add ``pnp_te_mm`` / ``pnp_add_mm`` statistics;
+    records of deformed crops with ``bend`` / ``bend_oracle`` (``bendfit.bend_record``) add
+    statistics of those fits' ``BEND_KEYS``.
     """
     overall = _group(records)
     per_object = {}

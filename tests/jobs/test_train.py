@@ -8,6 +8,7 @@ from hydra import compose, initialize_config_dir
 
 from factory.config import ConfigError
 from factory.train.crops import CropConfig
+from factory.train.dataset import SplitConfig
 from factory.train.loop import EvalConfig, OptimConfig, TrainConfig
 from factory.train.model import ModelConfig
 from factory.train.coordinates import RenderedCoordinates
@@ -166,3 +167,19 @@ def test_fine_tuning_on_an_annotated_bop_folder_reports_before_and_after(tmp_pat
     wider = TrainConfig(**{**config.__dict__, "model": ModelConfig(base_channels=12, depth=2)})
     with pytest.raises(ConfigError, match="model.base_channels"):
         run_training(str(tmp_path / "real"), real, wider, str(tmp_path / "other"), cpu, init=str(tmp_path / "synth"))
+
+
+@pytest.mark.slow
+def test_deformed_test_crops_get_a_bend_fit_scored_against_the_true_variant(tmp_path, household):
+    built = build_run(tmp_path / "run", household, committed=(0, 1))
+    source = open_frame_source(built.url)
+    config = TrainConfig(**{**tiny_config(1).__dict__, "seed": 1, "crop": CropConfig(size=32, min_px_visib=16),
+                            "eval": EvalConfig(n_panels=0), "split": SplitConfig(val_fraction=0.0, test_fraction=0.5)})
+    metrics = run_training(built.url, source, config, str(tmp_path / "out"), torch.device("cpu"), keep_checkpoints=0)
+    records = json.loads((tmp_path / "out" / "records.json").read_text())
+    bent = [r for r in records if r["variant_id"] >= 0]  # seed 1 puts a bent scene into the test split
+    assert bent and all("bend_oracle" in r for r in bent)
+    assert all("bend" not in r and "bend_oracle" not in r for r in records if r["variant_id"] < 0)
+    oracle = metrics["overall"]["bend_oracle"]
+    assert oracle["vertex_mm"]["n"] == len(bent) and 0 < oracle["vertex_mm"]["median"] < 100
+    assert oracle["total_err_deg"]["n"] == 0  # this test run records no chain: no bend error to report
