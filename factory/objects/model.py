@@ -6,7 +6,6 @@ from functools import cached_property
 
 import numpy as np
 import trimesh
-from scipy.spatial import ConvexHull, QhullError
 
 from factory.raycast import interpolate, sample_texture
 
@@ -108,33 +107,159 @@ class ObjectModel:
         return replace(self, obj_id=obj_id)
 
 
-def diameter(vertices: np.ndarray) -> float:
-    """Largest distance between two vertices, exact.
+MORTON_BITS = 21  # octree depth limit: 21 bits per axis fill a 63-bit Morton code
+PAIR_BLOCK = 1 << 19  # point or cell pairs per vectorised step (~40 MB of temporaries)
+MAX_CELL_PAIRS = 1 << 23  # bound on the cell pairs one refinement step may keep (64 children pairs each)
+LEAF_POINTS = 16  # refinement stops once every cell left in a pair holds at most this many points
+DIAMETER_RTOL = 1e-12  # relative slack of the diameter: pairs closer than this to the best are not refined
 
-    The farthest pair lies on the convex hull. A farthest-point walk gives a lower bound D0; a
-    pair can only beat it if both points lie at least ``D0 - r_max`` from the bbox centre, so
-    only those are compared pairwise (milliseconds instead of seconds on dense smooth meshes).
+
+def _spread_bits(x: np.ndarray) -> np.ndarray:
+    """(N,) uint64 with the low 21 bits of ``x`` moved to every third bit (Morton interleave)."""
+    x = x.astype(np.uint64) & np.uint64(0x1FFFFF)
+    for shift, mask in ((32, 0x1F00000000FFFF), (16, 0x1F0000FF0000FF), (8, 0x100F00F00F00F00F),
+                        (4, 0x10C30C30C30C30C3), (2, 0x1249249249249249)):
+        x = (x | (x << np.uint64(shift))) & np.uint64(mask)
+    return x
+
+
+def _pair_distance2(points: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+    """Squared distances between ``points[i]`` and ``points[j]``, summed x, y, z in that order
+    (the same float64 value as ``scipy.spatial.distance.pdist``)."""
+    d = points[i] - points[j]
+    return d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]
+
+
+@dataclass(frozen=True)
+class _Cells:
+    """Occupied octree cells of one level over Morton-sorted points: ``start`` (K,) first point
+    of each cell, ``count`` (K,), bounding box ``lo``/``hi`` (K, 3) and ``reach`` (K,), the largest
+    distance of a point in the cell from the common centre."""
+
+    start: np.ndarray
+    count: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    reach: np.ndarray
+
+    @classmethod
+    def of(cls, points: np.ndarray, radius: np.ndarray, start: np.ndarray) -> "_Cells":
+        return cls(start, np.diff(np.r_[start, len(points)]), np.minimum.reduceat(points, start, axis=0),
+                   np.maximum.reduceat(points, start, axis=0), np.maximum.reduceat(radius, start))
+
+    def bound2(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Squared upper bound of the distance between a point of cell ``a`` and one of ``b``: the
+        smaller of the boxes' largest distance and the sum of the cells' reaches from the centre."""
+        d = np.maximum(np.abs(self.hi[a] - self.lo[b]), np.abs(self.hi[b] - self.lo[a]))
+        reach = self.reach[a] + self.reach[b]
+        return np.minimum(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2], reach * reach)
+
+
+def _expand(first_a: np.ndarray, count_a: np.ndarray, first_b: np.ndarray, count_b: np.ndarray,
+            same: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every (i, j) with i in ``first_a + [0, count_a)`` and j in ``first_b + [0, count_b)`` per
+    row, i <= j where the row pairs a range with itself (``same``)."""
+    m = count_a * count_b
+    row = np.repeat(np.arange(len(m)), m)
+    k = np.arange(int(m.sum())) - np.repeat(np.cumsum(m) - m, m)
+    i = first_a[row] + k // count_b[row]
+    j = first_b[row] + k % count_b[row]
+    keep = ~same[row] | (i <= j)
+    return i[keep], j[keep]
+
+
+def _batches(weights: np.ndarray, limit: int):
+    """Consecutive slices of rows whose ``weights`` sum to at most ``limit`` (or one row)."""
+    total = np.cumsum(weights)
+    start = 0
+    while start < len(weights):
+        base = int(total[start - 1]) if start else 0
+        end = max(start + 1, int(np.searchsorted(total, base + limit, side="right")))
+        yield slice(start, end)
+        start = end
+
+
+def _split_rows(first_a, count_a, first_b, count_b, limit: int):
+    """The same pairs of index ranges with each A range cut so that no row pairs more than
+    ``limit`` points (a row ``i`` becomes rows over consecutive parts of its A range)."""
+    step = np.maximum(1, limit // count_b)
+    parts = -(-count_a // step)
+    row = np.repeat(np.arange(len(count_a)), parts)
+    offset = (np.arange(int(parts.sum())) - np.repeat(np.cumsum(parts) - parts, parts)) * step[row]
+    return (row, first_a[row] + offset, np.minimum(step[row], count_a[row] - offset), first_b[row], count_b[row])
+
+
+def diameter(vertices: np.ndarray) -> float:
+    """Largest distance between two vertices (BOP's definition), in memory linear in V.
+
+    vertices : (V, 3) float64, any unit; returns the distance in the same unit.
+
+    Branch and bound over an octree of the points in Morton order: a pair of cells is refined
+    while an upper bound of its distances (the boxes' largest distance, or the two cells' reach
+    from the bbox centre) exceeds the best distance found so far; the pairs left at the finest
+    level are compared point by point in blocks of ``PAIR_BLOCK``. The result is the distance of
+    an actual vertex pair, computed as ``pdist`` does, and no pair is longer by more than a
+    relative ``DIAMETER_RTOL`` (1e-12): pairs within that of the best are not refined, which
+    keeps symmetric shapes (a sphere, a can, whose diameter is attained by thousands of pairs)
+    as cheap as any. Memory is O(V) plus fixed-size blocks: about 400 MB for 2 M vertices.
     """
-    points = np.asarray(vertices, dtype=np.float64)
+    points = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     if len(points) < 2:
         return 0.0
-    try:
-        points = points[ConvexHull(points).vertices]
-    except (QhullError, ValueError):
-        pass  # flat or tiny point sets: all points stay candidates
-    anchor = points[0]
-    best = 0.0
-    for _ in range(4):
-        dist = np.linalg.norm(points - anchor, axis=1)
-        far = int(np.argmax(dist))
-        best = max(best, float(dist[far]))
-        anchor = points[far]
-    centre = (points.min(0) + points.max(0)) / 2.0
-    radius = np.linalg.norm(points - centre, axis=1)
-    candidates = points[radius >= best - radius.max() - 1e-12]
-    block = 1024
-    for start in range(0, len(candidates), block):
-        chunk = candidates[start:start + block]
-        d2 = ((chunk[:, None, :] - candidates[None, :, :]) ** 2).sum(-1)
-        best = max(best, float(np.sqrt(d2.max())))
-    return best
+    if not np.isfinite(points).all():
+        raise ValueError("diameter of points with NaN or infinite coordinates")
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    span = float((hi - lo).max())
+    if span == 0.0:
+        return 0.0
+    cells_per_axis = 1 << MORTON_BITS
+    grid = np.minimum(((points - lo) * (cells_per_axis / span)).astype(np.int64), cells_per_axis - 1)
+    code = (_spread_bits(grid[:, 0]) << np.uint64(2)) | (_spread_bits(grid[:, 1]) << np.uint64(1)) | _spread_bits(grid[:, 2])
+    del grid
+    order = np.argsort(code, kind="stable")
+    points, code = points[order], code[order]
+    del order
+    radius = np.linalg.norm(points - (lo + hi) / 2.0, axis=1)
+
+    def level_cells(level: int) -> _Cells:
+        key = code >> np.uint64(3 * (MORTON_BITS - level))
+        return _Cells.of(points, radius, np.flatnonzero(np.r_[True, key[1:] != key[:-1]]))
+
+    def beaten(bound2: np.ndarray) -> np.ndarray:
+        return bound2 > best2 * (1.0 + DIAMETER_RTOL) ** 2
+
+    cells = level_cells(0)
+    pairs_a = pairs_b = np.zeros(1, dtype=np.int64)
+    best2 = 0.0
+    for level in range(1, MORTON_BITS + 1):
+        if cells.count[np.union1d(pairs_a, pairs_b)].max() <= LEAF_POINTS or len(pairs_a) * 64 > MAX_CELL_PAIRS:
+            break
+        children = level_cells(level)
+        first_child = np.searchsorted(children.start, cells.start)
+        n_children = np.diff(np.r_[first_child, len(children.start)])
+        kept = []
+        for rows in _batches(n_children[pairs_a] * n_children[pairs_b], PAIR_BLOCK):
+            a, b = pairs_a[rows], pairs_b[rows]
+            ca, cb = _expand(first_child[a], n_children[a], first_child[b], n_children[b], a == b)
+            best2 = max(best2, float(_pair_distance2(points, children.start[ca], children.start[cb]).max()))
+            bound2 = children.bound2(ca, cb)
+            keep = beaten(bound2)
+            kept.append((ca[keep], cb[keep], bound2[keep]))
+        keep = beaten(np.concatenate([k[2] for k in kept]))
+        pairs_a, pairs_b = np.concatenate([k[0] for k in kept])[keep], np.concatenate([k[1] for k in kept])[keep]
+        cells = children
+        if len(pairs_a) == 0:
+            return float(np.sqrt(best2))
+
+    bound2 = cells.bound2(pairs_a, pairs_b)
+    by_bound = np.argsort(-bound2, kind="stable")
+    a, b = pairs_a[by_bound], pairs_b[by_bound]
+    row, first_a, count_a, first_b, count_b = _split_rows(cells.start[a], cells.count[a], cells.start[b],
+                                                          cells.count[b], PAIR_BLOCK)
+    bound2, same = bound2[by_bound][row], (a == b)[row]
+    for rows in _batches(count_a * count_b, PAIR_BLOCK):
+        live = np.flatnonzero(beaten(bound2[rows])) + rows.start
+        if len(live):
+            i, j = _expand(first_a[live], count_a[live], first_b[live], count_b[live], same[live])
+            best2 = max(best2, float(_pair_distance2(points, i, j).max()))
+    return float(np.sqrt(best2))
