@@ -140,6 +140,8 @@ def run_annotation(cfg: AnnotateJob) -> dict:
     for i in range(n):
         try:
             image = rec.image(i)
+        except ConfigError:  # intrinsics for another image size: the whole recording is wrong
+            raise
         except (ValueError, FileNotFoundError) as exc:
             unreadable[i] = f"unreadable image: {exc}"
             images.append(None)

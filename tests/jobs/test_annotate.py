@@ -1,0 +1,133 @@
+"""forge-annotate on small hand-made inputs: a one-tag fixture for the teabox and a recording of
+warped tag images (fast); the rendered end to end run is in test_record_sim.py."""
+import json
+
+import numpy as np
+import pytest
+import trimesh
+from hydra import compose, initialize_config_dir
+
+from factory.annotate import AnnotateConfig
+from factory.config import ConfigError
+from factory.tags import render_tags_view
+from jobs.annotate import AnnotateJob, main, run_annotation
+from jobs.common import CONF_DIR
+from storage.bop import open_bop
+from storage.fixtures import write_json, write_stl_mm
+from storage.images import write_png
+from storage.recordings import CameraInfo, write_recording
+from tests.factory.test_annotate import K, T_BASE_FRAME, camera_poses, fixture_record
+
+
+def make_fixture(root, size_mm=40.0):
+    """FIXDIR/000006_teabox with fixture.json (one tag, id 5, 4 cm above the object's centre) and a plate as fixture.stl."""
+    folder = root / "000006_teabox"
+    write_json(folder / "fixture.json", fixture_record(size_mm=size_mm))
+    write_stl_mm(folder / "fixture.stl", trimesh.creation.box((0.06, 0.06, 0.004), trimesh.transformations.translation_matrix([0, 0, 0.038])))
+    return root
+
+
+def make_recording(root, n=4, *, phases=("fixture_on", "fixture_on", "fixture_off", "fixture_off"), poses=True,
+                   extra_tag=None, width=640):
+    """Warped-tag images of the fixture's tag at T_BASE_FRAME seen from ``camera_poses``."""
+    cams = camera_poses(n)
+    T_frame_tag = np.asarray(fixture_record()["tags"][0]["T_frame_tag"])
+    for k, (T, phase) in enumerate(zip(cams, phases)):
+        tags = [] if phase == "fixture_off" else [(5, np.linalg.inv(T) @ T_BASE_FRAME @ T_frame_tag)]
+        if extra_tag is not None:
+            tags.append((extra_tag, np.linalg.inv(T) @ T_BASE_FRAME @ T_frame_tag @ _shift(0.09)))
+        write_png(root / "rgb" / f"{k:06d}.png", render_tags_view("tag36h11", tags, 0.04, K, (640, 480)))
+    stems = [f"{k:06d}" for k in range(n)]
+    write_recording(root, CameraInfo(K, None, width, 480), stems, T_base_cam=cams if poses else None, phases=list(phases))
+    return root
+
+
+def _shift(x):
+    T = np.eye(4)
+    T[0, 3] = x
+    return T
+
+
+def job(tmp_path, rec, fixtures, **kw):
+    return AnnotateJob(recording=str(rec), fixtures=str(fixtures), out_dir=str(tmp_path / "bop"), **kw)
+
+
+def test_annotates_fixture_off_frames_through_poses_into_a_bop_split(tmp_path):
+    fixtures = make_fixture(tmp_path / "fix")
+    rec = make_recording(tmp_path / "rec")
+    result = run_annotation(job(tmp_path, rec, fixtures, report=True))
+    assert result["frames"] == 4 and result["annotation"].source == "poses"
+    ds = open_bop(tmp_path / "bop", "test")
+    assert len(ds) == 4
+    for index, T_base_cam in enumerate(camera_poses(4)):
+        (gt,) = ds.instances(index)
+        truth = np.linalg.inv(T_base_cam) @ T_BASE_FRAME
+        assert gt.obj_id == 6 and np.linalg.norm(gt.T_m2c[:3, 3] - truth[:3, 3]) < 1e-3
+        _, T_w2c, _ = ds.camera(index)
+        assert np.allclose(T_w2c, np.linalg.inv(T_base_cam), atol=1e-6)
+        assert gt.px_count_visib > 1000
+    scene = tmp_path / "bop" / "test" / "000000"
+    annotation = json.loads((scene / "annotation.json").read_text())
+    assert annotation["frames"]["2"]["phase"] == "fixture_off" and annotation["frames"]["0"]["tags"]["000006_teabox"]["ids"] == [5]
+    assert annotation["not_annotated"] == []
+    assert (tmp_path / "bop" / "models" / "obj_000006.ply").is_file()
+    report = json.loads((tmp_path / "bop" / "accuracy.json").read_text())
+    assert set(report) == {"depth", "detection", "removal"}  # no depth, no truth.json here
+    assert (tmp_path / "bop" / "accuracy.png").is_file()
+
+
+def test_an_unreadable_image_is_listed_with_its_reason(tmp_path):
+    fixtures = make_fixture(tmp_path / "fix")
+    rec = make_recording(tmp_path / "rec")
+    (rec / "rgb" / "000003.png").write_bytes(b"broken")
+    result = run_annotation(job(tmp_path, rec, fixtures))
+    assert result["frames"] == 3
+    annotation = json.loads((tmp_path / "bop" / "test" / "000000" / "annotation.json").read_text())
+    assert annotation["not_annotated"][0]["frame"] == "000003" and "unreadable" in annotation["not_annotated"][0]["reason"]
+
+
+def _bad_inputs(tmp_path):
+    """name -> (a job whose input is bad, the message expected)."""
+    ok_fix = make_fixture(tmp_path / "fix")
+    cases = {}
+    cases["unknown tag id"] = (job(tmp_path, make_recording(tmp_path / "r1", extra_tag=42), ok_fix),
+                               "tags that no fixture declares: id 42")
+    cases["tag size"] = (job(tmp_path, make_recording(tmp_path / "r2"), ok_fix,
+                             annotate=AnnotateConfig(tag_size_mm=30.0)), "declares 40 mm tags")
+    cases["intrinsics"] = (job(tmp_path, make_recording(tmp_path / "r3", width=800), ok_fix), "camera.json says 800 x 480")
+    cases["no fixture-on"] = (job(tmp_path, make_recording(tmp_path / "r4", phases=["fixture_off"] * 4), ok_fix),
+                              "no fixture-on frame")
+    short = make_recording(tmp_path / "r5")
+    poses = json.loads((short / "poses.json").read_text())
+    del poses["T_base_cam"]["000003"]
+    (short / "poses.json").write_text(json.dumps(poses))
+    cases["short poses"] = (job(tmp_path, short, ok_fix), "3 pose(s) for 4 images")
+    return cases
+
+
+def test_each_bad_input_is_a_config_error_and_nothing_is_written(tmp_path):
+    for name, (bad, message) in _bad_inputs(tmp_path).items():
+        with pytest.raises(ConfigError) as err:
+            run_annotation(bad)
+        assert message in str(err.value), (name, str(err.value))
+        assert not (tmp_path / "bop").exists() and not list(tmp_path.glob(".bop.partial-*")), name
+
+
+def test_bad_input_exits_2_with_its_message_through_the_entry_point(tmp_path, capsys):
+    fixtures = make_fixture(tmp_path / "fix")
+    rec = make_recording(tmp_path / "rec", extra_tag=42)
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose(config_name="annotate", overrides=[f"recording={rec}", f"fixtures={fixtures}",
+                                                          f"out_dir={tmp_path / 'bop'}"])
+    with pytest.raises(SystemExit) as exit_info:
+        main.__wrapped__(cfg)
+    assert exit_info.value.code == 2
+    assert "id 42" in capsys.readouterr().err
+    assert not (tmp_path / "bop").exists()
+
+
+def test_an_existing_output_folder_is_refused(tmp_path):
+    (tmp_path / "bop").mkdir()
+    (tmp_path / "bop" / "keep.txt").write_text("x")
+    with pytest.raises(ConfigError, match="not empty"):
+        run_annotation(job(tmp_path, tmp_path / "rec", tmp_path / "fix"))

@@ -1,0 +1,93 @@
+"""forge-record-sim -> forge-annotate end to end on rendered recordings with known truth."""
+import json
+
+import numpy as np
+import pytest
+from hydra import compose, initialize_config_dir
+
+from factory.annotate import pose_error
+from factory.config import ConfigError
+from factory.recording import RecordSimConfig
+from jobs.annotate import AnnotateJob, load_fixtures, run_annotation
+from jobs.check_bop import run as check_bop
+from jobs.common import CONF_DIR
+from jobs.fixtures import main as forge_fixture
+from jobs.record_sim import record
+from storage.recordings import open_recording
+
+
+def make_fixtures(out, names):
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose(config_name="fixture", overrides=["objects=household", f"objects.names=[{','.join(names)}]",
+                                                        f"out_dir={out}", "sheet_dpi=150", "preview_size=32"])
+    forge_fixture.__wrapped__(cfg)
+    return out
+
+
+@pytest.fixture(scope="module")
+def annotated(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sim")
+    fixtures = make_fixtures(root / "fix", ["teabox", "pringles"])
+    record(str(fixtures), str(root / "rec"), RecordSimConfig(resolution_scale=0.5))
+    result = run_annotation(AnnotateJob(recording=str(root / "rec"), fixtures=str(fixtures), out_dir=str(root / "bop"),
+                                        report=True))
+    return root, result
+
+
+@pytest.mark.slow
+def test_annotation_reproduces_the_truth_of_every_frame_incl_fixture_off(annotated):
+    root, result = annotated
+    rec = open_recording(root / "rec")
+    specs = {o.key: o for r in result["annotation"].fixtures for o in r.spec.objects}
+    errors = {}
+    for f, (truth, phase) in enumerate(zip(rec.truth, rec.phases)):
+        for key, T in truth.items():
+            errors.setdefault(phase, []).append(pose_error(T, result["annotation"].T_cam_obj[f][key], specs[key].spin_axis))
+    assert set(errors) == {"fixture_on", "fixture_off", "reattached"}
+    for phase, values in errors.items():
+        mm, deg = np.max(values, axis=0)
+        assert mm < 1.0 and deg < 0.5, (phase, mm, deg)  # at half the paper's resolution
+    report = result["report"]
+    assert report["truth"]["translation_mm"] < 0.6
+    assert report["detection"]["translation_mm"] < 0.5 and report["removal"]["translation_mm"] < 1.0
+    assert abs(report["depth"]["mean_mm"]) < 1.5 and report["depth"]["outliers"] >= 0
+    assert set(report["depth"]["per_object"]) == {"4", "6"}
+
+
+@pytest.mark.slow
+def test_the_annotated_split_passes_forge_check_bop(annotated, capsys):
+    root, _ = annotated
+    assert check_bop([str(root / "bop"), "--split", "test", "--quiet"]) == 0, capsys.readouterr().out
+    report = json.loads((root / "bop" / "accuracy.json").read_text())
+    assert set(report) == {"depth", "detection", "removal", "truth"}
+
+
+def test_record_sim_config_names_bad_keys():
+    with pytest.raises(ConfigError) as err:
+        RecordSimConfig(camera="canon")
+    assert err.value.key == "camera"
+    with pytest.raises(ConfigError) as err:
+        RecordSimConfig(distances_m=[0.5, 1.0], elevations_deg=[80.0])
+    assert err.value.key == "elevations_deg"
+
+
+@pytest.mark.slow
+def test_a_small_recording_has_its_phases_poses_and_truth(tmp_path):
+    fixtures = make_fixtures(tmp_path / "fix", ["teabox"])
+    n = record(str(fixtures), str(tmp_path / "rec"), RecordSimConfig(resolution_scale=0.1, supersample=1,
+                                                                       azimuths_deg=[30.0], n_on=1, n_off=1, n_reattached=1,
+                                                                       jpeg_quality=0, distortion=[-0.1, 0.0, 0.0, 0.0]))
+    rec = open_recording(tmp_path / "rec")
+    assert n == 3 and rec.phases == ["fixture_on", "fixture_off", "reattached"]
+    assert rec.rgb_paths[0].suffix == ".png" and rec.cameras[0].dist is not None
+    assert (rec.cameras[0].width, rec.cameras[0].height) == (246, 206)
+    (spec,) = [f.spec for f in load_fixtures(str(fixtures))]
+    T_cam_obj = rec.truth[0]["6"]
+    T_world_obj = rec.T_base_cam[0] @ T_cam_obj
+    assert abs(T_world_obj[2, 3] - 0.0375) < 1e-6  # the teabox stands on the table (z = 0), its centre 37.5 mm up
+    depth = rec.depth(0)
+    centre = rec.cameras[0].K @ T_cam_obj[:3, 3]
+    u, v = (centre[:2] / centre[2]).round().astype(int)
+    assert 0 < depth[v, u] < T_cam_obj[2, 3]  # the box's top is nearer than its centre
+    with pytest.raises(ConfigError, match="not empty"):
+        record(str(fixtures), str(tmp_path / "rec"), RecordSimConfig())

@@ -1,0 +1,57 @@
+import json
+
+import numpy as np
+import pytest
+
+from factory.config import ConfigError
+from storage.recordings import CameraInfo, open_recording, write_frame, write_recording
+
+K = np.array([[500.0, 0, 79.5], [0, 500.0, 59.5], [0, 0, 1]])
+
+
+def recording(root, n=3, dist=None, depth_scale=0.1):
+    stems = [f"{k:06d}" for k in range(n)]
+    rng = np.random.default_rng(0)
+    for stem in stems:
+        depth = rng.uniform(0.3, 1.2, (120, 160)).astype(np.float32)
+        depth[0, 0] = 0.0
+        write_frame(root, stem, rng.integers(0, 255, (120, 160, 3), dtype=np.uint8), depth, depth_scale=depth_scale)
+    poses = [np.eye(4) for _ in stems]
+    write_recording(root, CameraInfo(K, dist, 160, 120, depth_scale), stems, T_base_cam=poses,
+                    phases=["fixture_on", "fixture_off", "reattached"][:n], truth=[{"6": np.eye(4)} for _ in stems])
+    return root
+
+
+def test_round_trip_of_images_depth_poses_phases_truth(tmp_path):
+    rec = open_recording(recording(tmp_path))
+    assert rec.frames == ["000000", "000001", "000002"] and rec.phases[2] == "reattached"
+    assert np.allclose(rec.T_base_cam[1], np.eye(4)) and np.allclose(rec.truth[0]["6"], np.eye(4))
+    depth = rec.depth(0)
+    assert depth.dtype == np.float32 and depth[0, 0] == 0 and 0.3 - 1e-4 <= depth[1:, 1:].min()
+    assert rec.image(0).shape == (120, 160, 3)
+
+
+def test_distortion_is_undone_on_reading(tmp_path):
+    rec = open_recording(recording(tmp_path, dist=np.array([-0.3, 0.1, 0, 0, 0])))
+    raw = open_recording(recording(tmp_path / "plain"))
+    assert not np.array_equal(rec.image(0), raw.image(0))
+    assert rec.depth(0)[60, 80] == raw.depth(0)[60, 80]  # the centre does not move
+
+
+@pytest.mark.parametrize("edit,message", [
+    (lambda r: (r / "camera.json").write_text(json.dumps({"K": K.tolist(), "width": 200, "height": 120})),
+     "camera.json says 200 x 120"),
+    (lambda r: (r / "poses.json").write_text(json.dumps({"T_base_cam": {"000000": np.eye(4).tolist()}})),
+     "1 pose(s) for 3 images"),
+    (lambda r: (r / "phases.json").write_text(json.dumps({"000000": "on", "000001": "fixture_off", "000002": "reattached"})),
+     "phases ['on'] are not among"),
+    (lambda r: (r / "camera.json").write_text(json.dumps({"K": [[1, 0], [0, 1]], "width": 160, "height": 120})),
+     "K must be"),
+    (lambda r: (r / "camera.json").unlink(), "camera.json: not found"),
+])
+def test_bad_recordings_name_the_file(tmp_path, edit, message):
+    root = recording(tmp_path)
+    edit(root)
+    with pytest.raises(ConfigError) as err:
+        open_recording(root).image(0)
+    assert message in str(err.value) and err.value.key == "recording"
