@@ -64,14 +64,14 @@ class CyclesConfig:
         f-number drawn from fstop.
     """
 
-    samples: int = 16
+    samples: int = 8
     adaptive_threshold: float = 0.05
     adaptive_min_samples: int = 0
     denoiser: str = "oidn"
     denoise_quality: str = "fast"
-    max_bounces: int = 3
-    diffuse_bounces: int = 2
-    glossy_bounces: int = 2
+    max_bounces: int = 2
+    diffuse_bounces: int = 1
+    glossy_bounces: int = 1
     clamp_indirect: float = 5.0
     filter_width: float = 1.5
     device: str = "auto"
@@ -81,9 +81,9 @@ class CyclesConfig:
     metallic: List[float] = field(default_factory=lambda: [0.0, 0.3])
     base_color_jitter: float = 0.1
     scenery_roughness: List[float] = field(default_factory=lambda: [0.5, 1.0])
-    light_energy: List[float] = field(default_factory=lambda: [40.0, 200.0])
+    light_energy: List[float] = field(default_factory=lambda: [25.0, 120.0])
     light_temperature: List[float] = field(default_factory=lambda: [3500.0, 8000.0])
-    ceiling_energy: List[float] = field(default_factory=lambda: [10.0, 60.0])
+    ceiling_energy: List[float] = field(default_factory=lambda: [5.0, 40.0])
     ceiling_size: float = 1.0
     ceiling_height: List[float] = field(default_factory=lambda: [1.5, 2.5])
     world_strength: List[float] = field(default_factory=lambda: [0.05, 0.3])

@@ -5,10 +5,10 @@ backend: cycles
 shadows: false
 visib_delta: 0.005
 cycles:
-  samples: 16
+  samples: 8
   adaptive_threshold: 0.05
   denoiser: oidn
   denoise_quality: fast
-  max_bounces: 3
+  max_bounces: 2
   device: auto
   threads: 0
