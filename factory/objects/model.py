@@ -111,7 +111,9 @@ MORTON_BITS = 21  # octree depth limit: 21 bits per axis fill a 63-bit Morton co
 PAIR_BLOCK = 1 << 19  # point or cell pairs per vectorised step (~40 MB of temporaries)
 MAX_CELL_PAIRS = 1 << 23  # bound on the cell pairs one refinement step may keep (64 children pairs each)
 LEAF_POINTS = 16  # refinement stops once every cell left in a pair holds at most this many points
-DIAMETER_RTOL = 1e-12  # relative slack of the diameter: pairs closer than this to the best are not refined
+EXACT_WORK = 1 << 26  # cell and point pairs examined before pairs within DIAMETER_RTOL of the best are dropped
+DIAMETER_RTOL = 1e-12  # the diameter's relative error bound once EXACT_WORK is spent (float ties on symmetric shapes)
+REACH_SLACK = 2e-15  # relative rounding allowance of the reach bound (a few ulps of three roundings)
 
 
 def _spread_bits(x: np.ndarray) -> np.ndarray:
@@ -151,7 +153,7 @@ class _Cells:
         """Squared upper bound of the distance between a point of cell ``a`` and one of ``b``: the
         smaller of the boxes' largest distance and the sum of the cells' reaches from the centre."""
         d = np.maximum(np.abs(self.hi[a] - self.lo[b]), np.abs(self.hi[b] - self.lo[a]))
-        reach = self.reach[a] + self.reach[b]
+        reach = (self.reach[a] + self.reach[b]) * (1.0 + REACH_SLACK)
         return np.minimum(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2], reach * reach)
 
 
@@ -198,10 +200,12 @@ def diameter(vertices: np.ndarray) -> float:
     while an upper bound of its distances (the boxes' largest distance, or the two cells' reach
     from the bbox centre) exceeds the best distance found so far; the pairs left at the finest
     level are compared point by point in blocks of ``PAIR_BLOCK``. The result is the distance of
-    an actual vertex pair, computed as ``pdist`` does, and no pair is longer by more than a
-    relative ``DIAMETER_RTOL`` (1e-12): pairs within that of the best are not refined, which
-    keeps symmetric shapes (a sphere, a can, whose diameter is attained by thousands of pairs)
-    as cheap as any. Memory is O(V) plus fixed-size blocks: about 400 MB for 2 M vertices.
+    an actual vertex pair computed as ``pdist`` does, and it is ``pdist(vertices).max()`` to the
+    bit unless the search examines more than ``EXACT_WORK`` pairs: then pairs within a relative
+    ``DIAMETER_RTOL`` (1e-12) of the best are no longer refined, so a dense, exactly symmetric
+    shape (a million points of a sphere, whose diameter thousands of pairs attain up to rounding)
+    costs seconds, not hours, and is off by at most 1e-12 relative. Memory is O(V) plus
+    fixed-size blocks: about 100 bytes a point.
     """
     points = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     if len(points) < 2:
@@ -226,11 +230,13 @@ def diameter(vertices: np.ndarray) -> float:
         return _Cells.of(points, radius, np.flatnonzero(np.r_[True, key[1:] != key[:-1]]))
 
     def beaten(bound2: np.ndarray) -> np.ndarray:
-        return bound2 > best2 * (1.0 + DIAMETER_RTOL) ** 2
+        slack = 0.0 if work < EXACT_WORK else DIAMETER_RTOL
+        return bound2 > best2 * (1.0 + slack) ** 2
 
     cells = level_cells(0)
     pairs_a = pairs_b = np.zeros(1, dtype=np.int64)
     best2 = 0.0
+    work = 0
     for level in range(1, MORTON_BITS + 1):
         if cells.count[np.union1d(pairs_a, pairs_b)].max() <= LEAF_POINTS or len(pairs_a) * 64 > MAX_CELL_PAIRS:
             break
@@ -241,6 +247,7 @@ def diameter(vertices: np.ndarray) -> float:
         for rows in _batches(n_children[pairs_a] * n_children[pairs_b], PAIR_BLOCK):
             a, b = pairs_a[rows], pairs_b[rows]
             ca, cb = _expand(first_child[a], n_children[a], first_child[b], n_children[b], a == b)
+            work += len(ca)
             best2 = max(best2, float(_pair_distance2(points, children.start[ca], children.start[cb]).max()))
             bound2 = children.bound2(ca, cb)
             keep = beaten(bound2)
@@ -261,5 +268,6 @@ def diameter(vertices: np.ndarray) -> float:
         live = np.flatnonzero(beaten(bound2[rows])) + rows.start
         if len(live):
             i, j = _expand(first_a[live], count_a[live], first_b[live], count_b[live], same[live])
+            work += len(i)
             best2 = max(best2, float(_pair_distance2(points, i, j).max()))
     return float(np.sqrt(best2))

@@ -23,10 +23,7 @@ def random_point_sets(rng):
 
 def test_diameter_equals_brute_force(rng):
     for points in random_point_sets(rng):
-        distances = pdist(points)
-        d = diameter(points)
-        assert np.isclose(d, distances.max(), rtol=DIAMETER_RTOL, atol=0), len(points)
-        assert d in distances  # the distance of an actual vertex pair, computed as pdist does
+        assert diameter(points) == pdist(points).max(), len(points)  # to the bit
 
 
 def test_diameter_of_flat_and_degenerate_points():
@@ -40,13 +37,14 @@ def test_diameter_of_flat_and_degenerate_points():
 def test_diameter_of_a_household_mesh_is_the_hull_brute_force(household):
     for model in household:
         hull = model.vertices[ConvexHull(model.vertices).vertices]
-        assert np.isclose(diameter(model.vertices), pdist(hull).max(), rtol=DIAMETER_RTOL, atol=0)
+        assert diameter(model.vertices) == pdist(hull).max()
 
 
 def test_diameter_of_a_dense_symmetric_scan_is_exact_in_bounded_memory(rng):
     """A noisy can of 600 k points and its mirror image through the origin: the diameter is
-    twice the largest radius (attained by every mirrored pair, the worst case for pruning),
-    reached in memory linear in the points (the pairwise block of old asked for 15 GB)."""
+    twice the largest radius (attained by every mirrored pair, the worst case for pruning;
+    exact to DIAMETER_RTOL), reached in memory linear in the points (the pairwise block of old
+    asked for 15 GB)."""
     side = rng.uniform(-0.06, 0.06, size=300_000)
     angle = rng.uniform(0, 2 * np.pi, size=300_000)
     radius = 0.033 + rng.normal(0, 5e-5, size=300_000)
