@@ -219,6 +219,19 @@ def test_bodies_that_roll_out_are_dropped_and_said():
     assert result.summary().startswith(f"{int(result.kept.sum())} of 10 bodies kept")
 
 
+def test_a_step_cap_above_the_settling_step_changes_nothing():
+    """Lowering max_steps (as scene=bop_pbr does) leaves every drop that settles before it byte-identical."""
+    bodies = small_bodies()
+    full = drop(bodies, PhysicsConfig(), rng=np.random.default_rng(5))
+    assert full.settled and full.steps < PhysicsConfig().max_steps
+    capped = drop(bodies, PhysicsConfig(max_steps=full.steps), rng=np.random.default_rng(5))
+    np.testing.assert_array_equal(full.poses, capped.poses)
+    np.testing.assert_array_equal(full.kept, capped.kept)
+    assert (capped.steps, capped.settled) == (full.steps, True)
+    short = drop(bodies, PhysicsConfig(max_steps=full.steps // 2), rng=np.random.default_rng(5))
+    assert not short.settled and (short.reasons == physics.REASON_UNSETTLED).any()
+
+
 def test_step_cap_marks_bodies_not_settled():
     cfg = PhysicsConfig(max_steps=20, rest_steps=10)
     result = drop(small_bodies(), cfg, rng=np.random.default_rng(0))
