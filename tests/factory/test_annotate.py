@@ -205,3 +205,21 @@ def test_undistort_inverts_the_simulated_distortion():
     recorded = distort(blob, Ks, dist)
     assert np.linalg.norm(centre(recorded) - [270.0, 40.0]) > 5.0
     assert np.linalg.norm(centre(undistort(recorded, Ks, dist)) - [270.0, 40.0]) < 0.2
+
+
+def test_a_scene_fixture_annotates_each_of_its_objects_and_names_repeats():
+    record = fixture_record(tags=((5, (0.0, 0.0, 0.04)), (7, (0.06, 0.0, 0.02))))
+    placed = [rigid((0, 0, 0), (-0.05, 0, 0)), rigid((0, 0, 90), (0.07, 0.02, 0))]
+    record["type"] = "scene"
+    record["objects"] = [{"obj_id": 6, "name": "teabox", "source": "household:teabox", "T_frame_obj": T.tolist()} for T in placed]
+    for tag in record["tags"]:
+        T_tag_frame = np.linalg.inv(np.asarray(tag["T_frame_tag"]))
+        tag["T_tag_obj"] = {"6#0": (T_tag_frame @ placed[0]).tolist(), "6#1": (T_tag_frame @ placed[1]).tolist()}
+    spec = FixtureSpec.from_record("scene", record)
+    assert [o.key for o in spec.objects] == ["6#0", "6#1"]
+    rng = np.random.default_rng(6)
+    cams = camera_poses(3)
+    result = annotate([detections_for(T, spec, rng=rng) for T in cams], [spec], [K] * 3, AnnotateConfig(), T_base_cam=cams)
+    for T_base_cam, T_cam_obj in zip(cams, result.T_cam_obj):
+        for key, T_frame_obj in zip(("6#0", "6#1"), placed):
+            assert pose_error(np.linalg.inv(T_base_cam) @ T_BASE_FRAME @ T_frame_obj, T_cam_obj[key])[0] < 0.5

@@ -9,6 +9,7 @@ from hydra import compose, initialize_config_dir
 
 from factory.annotate import AnnotateConfig
 from factory.config import ConfigError
+from factory.recording import distort
 from factory.tags import render_tags_view
 from jobs.annotate import AnnotateJob, main, run_annotation
 from jobs.common import CONF_DIR
@@ -28,7 +29,7 @@ def make_fixture(root, size_mm=40.0):
 
 
 def make_recording(root, n=4, *, phases=("fixture_on", "fixture_on", "fixture_off", "fixture_off"), poses=True,
-                   extra_tag=None, width=640):
+                   extra_tag=None, width=640, dist=None):
     """Warped-tag images of the fixture's tag at T_BASE_FRAME seen from ``camera_poses``."""
     cams = camera_poses(n)
     T_frame_tag = np.asarray(fixture_record()["tags"][0]["T_frame_tag"])
@@ -36,9 +37,10 @@ def make_recording(root, n=4, *, phases=("fixture_on", "fixture_on", "fixture_of
         tags = [] if phase == "fixture_off" else [(5, np.linalg.inv(T) @ T_BASE_FRAME @ T_frame_tag)]
         if extra_tag is not None:
             tags.append((extra_tag, np.linalg.inv(T) @ T_BASE_FRAME @ T_frame_tag @ _shift(0.09)))
-        write_png(root / "rgb" / f"{k:06d}.png", render_tags_view("tag36h11", tags, 0.04, K, (640, 480)))
+        image = render_tags_view("tag36h11", tags, 0.04, K, (640, 480))
+        write_png(root / "rgb" / f"{k:06d}.png", image if dist is None else distort(image, K, dist))
     stems = [f"{k:06d}" for k in range(n)]
-    write_recording(root, CameraInfo(K, None, width, 480), stems, T_base_cam=cams if poses else None, phases=list(phases))
+    write_recording(root, CameraInfo(K, None if dist is None else np.asarray(dist), width, 480), stems, T_base_cam=cams if poses else None, phases=list(phases))
     return root
 
 
@@ -74,6 +76,16 @@ def test_annotates_fixture_off_frames_through_poses_into_a_bop_split(tmp_path):
     report = json.loads((tmp_path / "bop" / "accuracy.json").read_text())
     assert set(report) == {"depth", "detection", "removal"}  # no depth, no truth.json here
     assert (tmp_path / "bop" / "accuracy.png").is_file()
+
+
+def test_distorted_images_are_undistorted_before_detection(tmp_path):
+    fixtures = make_fixture(tmp_path / "fix")
+    rec = make_recording(tmp_path / "rec", dist=[-0.25, 0.08, 0.0, 0.0, 0.0])
+    result = run_annotation(job(tmp_path, rec, fixtures))
+    for T_base_cam, T_cam_obj in zip(camera_poses(4), result["annotation"].T_cam_obj):
+        truth = np.linalg.inv(T_base_cam) @ T_BASE_FRAME
+        assert np.linalg.norm(T_cam_obj["6"][:3, 3] - truth[:3, 3]) < 3e-4  # 1.2 mm when the distortion is ignored
+    assert (tmp_path / "bop" / "test" / "000000" / "rgb" / "000000.png").is_file()  # the undistorted image
 
 
 def test_an_unreadable_image_is_listed_with_its_reason(tmp_path):
