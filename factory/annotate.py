@@ -23,7 +23,7 @@ from factory import amodal
 from factory.config import ConfigError, require
 from factory.frame import InstanceGT
 from factory.gt import bbox_from_corners, visib_fraction
-from factory.tags import TagObservation, joint_pose, resolve_ambiguity
+from factory.tags import PoseCandidate, TagObservation, joint_pose, resolve_ambiguity
 
 PHASES = ("fixture_on", "fixture_off", "reattached")
 ON_PHASES = ("fixture_on", "reattached")
@@ -211,10 +211,8 @@ def robust_mean_pose(Ts, *, min_mm: float, min_deg: float) -> RobustMean:
 
 
 def views(T_base_cam, *, max_mm: float, max_deg: float) -> list:
-    """View index per frame: frames whose camera pose is within ``max_mm`` / ``max_deg`` of a
-    view's first frame share it (in order of appearance); all 0 without poses."""
-    if T_base_cam is None:
-        return None
+    """View index per frame: frames whose camera pose (``T_base_cam``, (4, 4) each) is within
+    ``max_mm`` / ``max_deg`` of a view's first frame share it (in order of appearance)."""
     firsts, out = [], []
     for T in T_base_cam:
         for v, F in enumerate(firsts):
@@ -294,7 +292,7 @@ def annotate(detections, fixtures, K_per_frame, cfg: AnnotateConfig, *, T_base_c
     results = []
     for k, spec in enumerate(fixtures):
         seen = [f for f, poses in enumerate(frame_poses) if k in poses and phases[f] in ON_PHASES]
-        in_base = [[type(c)(base[f] @ c.T, c.rms) for c in frame_poses[f][k].joint.candidates] for f in seen]
+        in_base = [[PoseCandidate(base[f] @ c.T, c.rms) for c in frame_poses[f][k].joint.candidates] for f in seen]
         for f, choice in zip(seen, resolve_ambiguity(in_base)):
             frame_poses[f][k].T_cam_frame = frame_poses[f][k].joint.candidates[choice].T
         usable = [f for f in seen if phases[f] == "fixture_on" and frame_poses[f][k].joint.rms <= cfg.max_rms_px]
@@ -340,7 +338,7 @@ def tag_depth_ratios(frame_poses: dict, fixtures, depth: np.ndarray, K: np.ndarr
 def check_tag_size_by_depth(ratios, fixture_names, cfg: AnnotateConfig) -> None:
     """ConfigError when the tags' distances from their corners disagree with the captured depth
     by more than ``cfg.tag_size_tolerance`` (median over frames): a fixture.json from another tag size."""
-    if len(ratios) < 1:
+    if not ratios:
         return
     ratio = float(np.median(ratios))
     if abs(ratio - 1.0) > cfg.tag_size_tolerance:

@@ -112,18 +112,19 @@ def _out_dir(path: str) -> Path:
 
 
 def _bop_image_bytes(rec, index: int, image: np.ndarray, depth):
-    """(rgb name, rgb bytes, depth bytes or None) for the split: the recorded files as they are,
-    re-encoded (PNG) only when undistortion changed them."""
+    """(rgb extension, rgb bytes, depth bytes or None) for the split: the recorded files as they
+    are, re-encoded (PNG) only where undistortion changed them."""
     cam = rec.cameras[index]
-    distorted = cam.dist is not None and np.any(cam.dist)
+    distorted = cam.dist is not None and bool(np.any(cam.dist))
     src = rec.rgb_paths[index]
-    ext = ".jpg" if src.suffix.lower() in (".jpg", ".jpeg") and not distorted else ".png"
-    rgb = src.read_bytes() if not distorted and src.suffix.lower() in (".jpg", ".jpeg", ".png") else encode_image(image, ext)
-    depth_bytes = None
-    if depth is not None:
-        units = np.round(depth.astype(np.float64) * 1000.0 / cam.depth_scale).astype(np.uint16)
-        depth_bytes = rec.depth_paths[index].read_bytes() if not distorted else encode_image(units, ".png")
-    return ext, rgb, depth_bytes
+    kept = not distorted and src.suffix.lower() in (".jpg", ".jpeg", ".png")
+    ext = (".jpg" if src.suffix.lower() in (".jpg", ".jpeg") else ".png") if kept else ".png"
+    rgb = src.read_bytes() if kept else encode_image(image, ".png")
+    if depth is None:
+        return ext, rgb, None
+    if not distorted:
+        return ext, rgb, rec.depth_paths[index].read_bytes()
+    return ext, rgb, encode_image(np.round(depth.astype(np.float64) * 1000.0 / cam.depth_scale).astype(np.uint16), ".png")
 
 
 def run_annotation(cfg: AnnotateJob) -> dict:
