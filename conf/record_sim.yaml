@@ -5,9 +5,10 @@ defaults:
   - _self_
 fixtures: ""          # a forge-fixture out_dir (or one fixture folder)
 out_dir: ""           # the recording folder to write
-sim:
+sim:                        # sim.camera, not camera: conf/camera is the generator's camera group
   camera: ximea             # ximea (2464 x 2056) | manta (2056 x 1504)
-  resolution_scale: 0.25    # 1.0: the paper's resolution (about 1.5 s per frame here)
+  resolution_scale: 0.25    # 1.0: the paper's resolution
+  supersample: 2            # colour samples per pixel and axis, area-averaged
   distances_m: [0.5]        # the paper: [0.5, 1.0]
   elevations_deg: [80.0]    # the paper: [80, 50]
   azimuths_deg: [0.0, 90.0]
