@@ -41,7 +41,8 @@ from jobs.fanout import Cluster, ClusterConfig
 from storage.location import Location
 from storage.objects_store import (StoredObject, object_done, stored_object_ids, variant_chunk_done,
                                    write_canonical, write_variant_chunk)
-from storage.schema import CODECS, object_commit, use_codec_threads
+from storage.schema import (CODECS, DEFAULT_JPEG_QUALITY, DEFAULT_RGB, RGB_ENCODINGS, object_commit,
+                            use_codec_threads)
 from storage.runstore import (RunConfigMismatch, RunLocked, RunStore, ShardState, digest, record_sweep,
                               sweep_point_name)
 from storage.shards import ShardWriter
@@ -68,14 +69,23 @@ class RunConfig:
 
 @dataclass
 class StorageConfig:
-    """How bytes are stored; not part of the run's identity (checksums are of decoded arrays)."""
+    """How bytes are stored. Only ``rgb`` and ``jpeg_quality`` are part of the run's identity: they
+    change the decoded pixels; checksums are of decoded arrays, so codec and clevel do not."""
 
     codec: str = "lz4"
     clevel: int = 5
+    rgb: str = DEFAULT_RGB  # jpeg (what the BOP export writes, copied), png (lossless) or raw (Blosc)
+    jpeg_quality: int = DEFAULT_JPEG_QUALITY
 
     def __post_init__(self):
         require_choice(self.codec, "codec", CODECS)
         require(1 <= self.clevel <= 9, "clevel", f"must be in [1, 9], got {self.clevel}")
+        require_choice(self.rgb, "rgb", RGB_ENCODINGS)
+        require(1 <= self.jpeg_quality <= 100, "jpeg_quality", f"must be in [1, 100], got {self.jpeg_quality}")
+
+    def identity(self) -> dict:
+        """The keys that change decoded arrays (rgb as JPEG is other pixels); codec and clevel do not."""
+        return {"rgb": self.rgb, "jpeg_quality": int(self.jpeg_quality)}
 
 
 @dataclass
@@ -124,8 +134,8 @@ class Settings:
         """What makes a run this run: stored in run.json and compared on resume."""
         run = dataclasses.asdict(self.run)
         del run["n_shards"]
-        return {"seed": self.seed, "run": run, **{key: dataclasses.asdict(getattr(self, key))
-                                                  for key in ("objects", "deform", "scene", "camera", "render")}}
+        return {"seed": self.seed, "run": run, "storage": self.storage.identity(),
+                **{key: dataclasses.asdict(getattr(self, key)) for key in ("objects", "deform", "scene", "camera", "render")}}
 
 
 def settings_from(cfg: DictConfig) -> tuple[Settings, ClusterConfig]:
@@ -214,7 +224,7 @@ def shard_task(settings: Settings, shard_id: int, lock: dict | None = None) -> d
     store = RunStore(settings.run_dir)
     state = store.shard_state(shard_id)
     if state.state == "committed":
-        return {"shard_id": shard_id, "status": "skipped", "n_frames": state.record["n_frames"]}
+        return {"shard_id": shard_id, "status": "skipped", "n_frames": state.record["n_frames"], "record": state.record}
     start = time.perf_counter()
     try:
         if shard_id in settings.fail_shards:
@@ -227,7 +237,8 @@ def shard_task(settings: Settings, shard_id: int, lock: dict | None = None) -> d
         n_frames = settings.run.scenes_per_shard * camera.n_views
         writer = ShardWriter(store.location, shard_id, n_frames, camera.height, camera.width,
                              attrs={"seed": settings.seed}, codec=settings.storage.codec,
-                             clevel=settings.storage.clevel, attempt=attempt)
+                             clevel=settings.storage.clevel, attempt=attempt, rgb=settings.storage.rgb,
+                             jpeg_quality=settings.storage.jpeg_quality)
         timings: dict = {}
         for scene_index in range(settings.run.scenes_per_shard):
             rng = derive_rng(settings.seed, "scene", shard_id, scene_index)
@@ -269,14 +280,13 @@ def generate(settings: Settings, cluster: ClusterConfig) -> dict:
         lock = store.acquire_lock()
     except RunLocked as exc:
         raise JobFailed(str(exc)) from None
-    last_beat = [time.time()]
-    committed: dict[int, ShardState] = {}
+    last_beat, ledger = [time.time()], None
 
     def heartbeat():
         if time.time() - last_beat[0] > HEARTBEAT_SECONDS:
             store.heartbeat(lock)
-            if committed:
-                store.write_index(list(committed.values()))
+            if ledger is not None:
+                ledger.write_index()
             last_beat[0] = time.time()
 
     try:
@@ -298,28 +308,55 @@ def generate(settings: Settings, cluster: ClusterConfig) -> dict:
             _require_all(workers.map(variant_chunk_task, todo, key=lambda a: f"{a[1]}/{a[2]}", desc="variants",
                                      unit="variant chunk", heartbeat=heartbeat), "variant chunk")
             _report_failed_variants(store.location, [m.obj_id for m in loaded.models])
-            states = store.shard_states()
-            committed.update({s.shard_id: s for s in states if s.state == "committed"})
-            todo = [(settings_ref, s.shard_id, lock) for s in states if s.state != "committed"]
-            skipped = len(states) - len(todo)
-
-            def record_crash(result: dict) -> None:
-                if "record" in result:
-                    committed[result["shard_id"]] = ShardState(result["shard_id"], "committed", result["record"])
-                elif result["status"] == "failed" and "shard_id" not in result:  # the worker died, after its retries
-                    store.record_failure(result["key"], result["error"], result["detail"], 0.0)
-
-            outcome = workers.map(shard_task, todo, key=lambda a: a[1], desc="shards", unit="shard",
-                                  on_result=record_crash, heartbeat=heartbeat)
+            ledger = ShardLedger(store, store.shard_states())
+            ledger.write_index()
+            outcome = workers.map(shard_task, ledger.tasks(settings_ref, lock), total=len(ledger.todo),
+                                  key=lambda a: a[1], desc="shards", unit="shard", on_result=ledger.land,
+                                  heartbeat=heartbeat)
+            ledger.write_index()
     finally:
         store.release_lock(lock)
     states = store.shard_states()
-    store.write_index(states)
     write_contact_sheet(store, states)
     status = store.status(states)
-    summary = {**status, "skipped_committed": skipped, "ran": len(outcome.results),
-               "frames_this_run": outcome.frames, "seconds": outcome.seconds}
-    return summary
+    return {**status, "skipped_committed": ledger.n_shards - len(ledger.todo), "ran": len(outcome.results),
+            "frames_this_run": outcome.frames, "seconds": outcome.seconds}
+
+
+class ShardLedger:
+    """What the driver knows of its shards, kept for the run's index (``RunStore.write_index``):
+    the committed and failed states, how far down the to-do list it has submitted, what is in
+    flight. Shards are submitted in id order, so everything not yet submitted is one range."""
+
+    def __init__(self, store: RunStore, states: list[ShardState]):
+        self.store, self.n_shards = store, len(states)
+        self.known = {s.shard_id: s for s in states if s.state != "pending"}
+        self.todo = [s.shard_id for s in states if s.state != "committed"]
+        self.submitted, self.in_flight = 0, set()
+
+    def tasks(self, settings_ref, lock: dict):
+        """The shard tasks' arguments, in id order, noted as they are submitted."""
+        for shard_id in self.todo:
+            self.submitted += 1
+            self.in_flight.add(shard_id)
+            yield settings_ref, shard_id, lock
+
+    def land(self, result: dict) -> None:
+        shard_id = result["key"]
+        self.in_flight.discard(shard_id)
+        if "record" in result:
+            self.known[shard_id] = ShardState(shard_id, "committed", result["record"])
+        elif result["status"] == "failed":
+            self.known[shard_id] = ShardState(shard_id, "failed", {"error": result["error"]})
+            if "shard_id" not in result:  # the worker died (after its retries): the driver records it
+                self.store.record_failure(shard_id, result["error"], result["detail"], 0.0)
+        else:  # abandoned: no record, pending for the next driver
+            self.known.pop(shard_id, None)
+
+    def write_index(self) -> None:
+        frontier = self.todo[self.submitted] if self.submitted < len(self.todo) else self.n_shards
+        self.store.write_index(self.known.values(), n_shards=self.n_shards, unsettled_from=frontier,
+                               in_flight=self.in_flight)
 
 
 def _require_all(outcome, unit: str) -> None:

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import fsspec
+import fsspec.asyn
 import zarr
 from fsspec.implementations.local import LocalFileSystem
 
@@ -59,6 +60,23 @@ def _link_exclusive(path: Path, data: bytes) -> bool:
         tmp.unlink(missing_ok=True)
 
 
+async def _s3_names(fs, path: str, prefix: str, start_after: str) -> list[str]:
+    """Names below ``path`` on S3 from ListObjectsV2 with ``Prefix``/``StartAfter``/``Delimiter``."""
+    bucket, key, _ = fs.split_path(path)
+    base = f"{key}/" if key else ""
+    request = {"Bucket": bucket, "Prefix": base + prefix, "Delimiter": "/"}
+    if start_after:
+        request["StartAfter"] = base + start_after
+    names = []
+    while True:
+        page = await fs._call_s3("list_objects_v2", **request)
+        names += [item["Key"][len(base):] for item in page.get("Contents", [])]
+        names += [item["Prefix"][len(base):].rstrip("/") for item in page.get("CommonPrefixes", [])]
+        if not page.get("IsTruncated"):
+            return names
+        request["ContinuationToken"] = page["NextContinuationToken"]
+
+
 def encode_json(value: Any) -> bytes:
     return (json.dumps(value, indent=1, sort_keys=True) + "\n").encode()
 
@@ -94,22 +112,22 @@ class Location:
     def exists(self, relative: str) -> bool:
         return self.fs.exists(self.path(relative))
 
-    def listdir(self, relative: str = "", prefix: str = "") -> list[str]:
-        """Names (not paths) directly below ``relative`` that start with ``prefix``, sorted; empty
-        when it does not exist. One listing (on S3 filtered by the server: a prefix of 100 shard
-        names costs one request however many shards the run has)."""
+    def listdir(self, relative: str = "", prefix: str = "", start_after: str = "") -> list[str]:
+        """Names (not paths) directly below ``relative`` that start with ``prefix`` and sort after
+        ``start_after``, sorted; empty when it does not exist. One listing; on S3 the server does
+        the filtering (``Prefix``, ``StartAfter``), so a block of 100 shard names or the tail of a
+        run costs one request however many shards the run has."""
         path = self.path(relative)
         try:
             if self.is_local:
                 names = os.listdir(path)
-            elif prefix and self.fs.protocol in ("s3", ("s3", "s3a")):
-                names = [p.rstrip("/").rsplit("/", 1)[-1]
-                         for p in self.fs.find(path, maxdepth=1, withdirs=True, prefix=prefix)]
+            elif self.fs.protocol in ("s3", ("s3", "s3a")):
+                names = fsspec.asyn.sync(self.fs.loop, _s3_names, self.fs, path, prefix, start_after)
             else:
                 names = [p.rstrip("/").rsplit("/", 1)[-1] for p in self.fs.ls(path, detail=False)]
         except (FileNotFoundError, NotADirectoryError):
             return []
-        return sorted(name for name in names if name.startswith(prefix) and name != path.rsplit("/", 1)[-1])
+        return sorted(name for name in names if name.startswith(prefix) and name > start_after)
 
     def makedirs(self, relative: str = "") -> None:
         self.fs.makedirs(self.path(relative), exist_ok=True)
@@ -142,13 +160,13 @@ class Location:
         return True
 
     def read_many(self, relatives: list[str]) -> dict[str, bytes]:
-        """The bytes of several objects, fetched concurrently on object stores (relative -> bytes)."""
+        """The bytes of several objects, fetched concurrently on object stores, one GET each
+        (relative -> bytes)."""
         if not relatives:
             return {}
-        paths = {self.path(r): r for r in relatives}
-        if self.is_local:
-            return {r: Path(p).read_bytes() for p, r in paths.items()}
-        return {paths[p]: data for p, data in self.fs.cat(list(paths)).items()}
+        paths = [self.path(r) for r in relatives]
+        return dict(zip(relatives, self.fs.cat_ranges(paths, [None] * len(paths), [None] * len(paths),
+                                                      on_error="raise")))
 
     def read_json(self, relative: str) -> Any:
         data = self.read_bytes(relative)

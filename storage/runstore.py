@@ -13,6 +13,7 @@ import json
 import os
 import socket
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -22,6 +23,7 @@ from storage.location import Location
 LOCK_STALE_SECONDS = 300.0  # a lock from another host without a heartbeat for this long is stale
 INDEX_BLOCK = 100  # shard records listed together: one S3 prefix, the first 4 of 6 digits of the shard name
 LIST_THREADS = 8  # prefix listings in flight
+SELECTIVE_LISTINGS_PER = 200  # shards per selective listing beyond which one listing of shards/ is cheaper
 
 
 class RunConfigMismatch(RuntimeError):
@@ -208,46 +210,72 @@ class RunStore:
             return ShardState(shard_id, "failed", self.location.read_json(schema.shard_failure(shard_id)))
         return ShardState(shard_id, "pending")
 
-    def _index(self) -> dict[int, dict]:
-        try:
-            return {int(k): v for k, v in self.location.read_json(schema.SHARD_INDEX)["shards"].items()}
-        except FileNotFoundError:
-            return {}
-
     def _shard_names(self, shard_ids: list[int], n_shards: int) -> set[str]:
-        """Names in ``shards/`` of the records of ``shard_ids``: one listing per block of
-        ``INDEX_BLOCK`` shard names that holds any of them, or one listing of the whole folder
-        when that is fewer requests."""
-        blocks = sorted({shard_id // INDEX_BLOCK for shard_id in shard_ids})
-        if self.location.is_local or len(blocks) * INDEX_BLOCK * 4 > n_shards:
+        """Names in ``shards/`` of the records of ``shard_ids`` (sorted): one listing from the
+        first of the run's tail that they all are (``StartAfter``), one per block of
+        ``INDEX_BLOCK`` shard names for the others, or one of the whole folder when that is
+        fewer requests (and always locally)."""
+        tail = n_shards  # every shard of [tail, n_shards) is one of shard_ids
+        for shard_id in reversed(shard_ids):
+            if shard_id != tail - 1:
+                break
+            tail -= 1
+        blocks = sorted({shard_id // INDEX_BLOCK for shard_id in shard_ids if shard_id < tail})
+        requests = [{"prefix": f"{block:04d}"} for block in blocks]
+        requests += [{"start_after": f"{tail:06d}"}] if tail < n_shards else []
+        if self.location.is_local or len(requests) > max(1, n_shards // SELECTIVE_LISTINGS_PER):
             return set(self.location.listdir("shards"))
         with concurrent.futures.ThreadPoolExecutor(LIST_THREADS) as pool:
-            listings = pool.map(lambda block: self.location.listdir("shards", prefix=f"{block:04d}"), blocks)
+            listings = pool.map(lambda request: self.location.listdir("shards", **request), requests)
             return {name for names in listings for name in names}
 
     def shard_states(self) -> list[ShardState]:
-        """Every planned shard's state. Committed shards come from the driver's index where it has
-        them (commit records are immutable: one attempt creates each, nothing rewrites it); only
-        the rest are listed, by prefix, and only their records read. A 20 000-shard run costs a
-        handful of requests, not one or two per shard."""
+        """Every planned shard's state, from the driver's index (``write_index``) and the records.
+
+        The index settles what the driver knew when it wrote it: committed shards (immutable: one
+        attempt creates each commit record and nothing rewrites it) and failed shards it had not
+        yet resubmitted. Only the unsettled rest (in flight then, or not yet submitted: every
+        uncommitted shard from ``unsettled_from`` on) is listed, by prefix, and only its records
+        read. A finished 20 000-shard run costs one request; a resume a handful, not one or two
+        per shard. Without an index (a run made before it) every shard is unsettled."""
         n_shards = int(self.manifest()["plan"]["n_shards"])
-        index = self._index()
-        rest = [shard_id for shard_id in range(n_shards) if shard_id not in index]
-        names = self._shard_names(rest, n_shards) if rest else set()
-        commits = [s for s in rest if schema.shard_commit(s).rsplit("/", 1)[-1] in names]
-        failures = [s for s in rest if s not in commits and schema.shard_failure(s).rsplit("/", 1)[-1] in names]
+        try:
+            index = self.location.read_json(schema.SHARD_INDEX)
+        except FileNotFoundError:
+            index = {"n_shards": 0, "unsettled_from": 0, "in_flight": [], "committed": {}, "failed": {}}
+        frontier = min(int(index["unsettled_from"]), int(index["n_shards"]))
+        in_flight = set(index["in_flight"])
+        states = {int(k): ShardState(int(k), "committed", v) for k, v in index["committed"].items()}
+        unsettled = [s for s in range(n_shards) if s not in states and (s >= frontier or s in in_flight)]
+        states.update({int(k): ShardState(int(k), "failed", {"error": error}) for k, error in index["failed"].items()
+                       if int(k) < frontier and int(k) not in in_flight})
+        names = self._shard_names(unsettled, n_shards) if unsettled else set()
+        commits = [s for s in unsettled if schema.shard_commit(s).rsplit("/", 1)[-1] in names]
+        failures = [s for s in unsettled if s not in commits and schema.shard_failure(s).rsplit("/", 1)[-1] in names]
         records = self.location.read_many([schema.shard_commit(s) for s in commits]
                                           + [schema.shard_failure(s) for s in failures])
-        states = {s: ShardState(s, "committed", entry) for s, entry in index.items() if s < n_shards}
+        for s in unsettled:
+            states.pop(s, None)
         states.update({s: ShardState(s, "committed", digest(json.loads(records[schema.shard_commit(s)])))
                        for s in commits})
         states.update({s: ShardState(s, "failed", json.loads(records[schema.shard_failure(s)])) for s in failures})
         return [states.get(s, ShardState(s, "pending")) for s in range(n_shards)]
 
-    def write_index(self, states: list[ShardState]) -> None:
-        """Record the digests of the committed ``states`` (the driver, now and then and at the end)."""
-        self.location.write_json(schema.SHARD_INDEX, {"shards": {str(s.shard_id): s.record for s in states
-                                                                 if s.state == "committed"}})
+    def write_index(self, states: Iterable[ShardState], *, n_shards: int, unsettled_from: int,
+                    in_flight: Iterable[int] = ()) -> None:
+        """The driver's index: the committed and failed ``states`` it knows, and what may still
+        change without it knowing (shards ``in_flight`` and every uncommitted shard from
+        ``unsettled_from`` on, the ones it has not submitted yet). Written at each heartbeat and at
+        the end; only the driver holding the lock writes it."""
+        committed, failed = {}, {}
+        for state in states:
+            if state.state == "committed":
+                committed[str(state.shard_id)] = state.record
+            elif state.state == "failed":
+                failed[str(state.shard_id)] = state.record.get("error", "")
+        self.location.write_json(schema.SHARD_INDEX, {"n_shards": n_shards, "unsettled_from": unsettled_from,
+                                                      "in_flight": sorted(in_flight), "committed": committed,
+                                                      "failed": failed})
 
     def committed_shards(self) -> list[int]:
         return [s.shard_id for s in self.shard_states() if s.state == "committed"]

@@ -39,6 +39,7 @@ def test_records_round_trip_and_listing(location):
     assert location.listdir("shards") == ["000000.failed.json", "000001.commit.json"]
     assert location.listdir("shards", prefix="000001") == ["000001.commit.json"]
     assert location.listdir("missing") == [] and location.listdir("shards", prefix="0009") == []
+    assert location.listdir("shards", start_after="000000.failed.json") == ["000001.commit.json"]
     assert location.read_many(["shards/000001.commit.json", "shards/000000.failed.json"]) == {
         "shards/000001.commit.json": location.read_bytes("shards/000001.commit.json"),
         "shards/000000.failed.json": b"{}"}

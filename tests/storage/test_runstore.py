@@ -7,6 +7,7 @@ import time
 import pytest
 
 from storage import schema
+from tests.storage.moto_s3 import moto_server
 from storage.runstore import LOCK_STALE_SECONDS, RunConfigMismatch, RunLocked, RunStore, config_diff
 
 
@@ -105,16 +106,37 @@ def test_status_counts_states(tmp_path):
     assert status["pending"] == [1] and status["frames"] == 10 and status["frames_per_task_second"] == 5.0
 
 
-def test_index_answers_for_committed_shards_and_the_rest_is_listed(tmp_path):
-    store = RunStore(str(tmp_path))
-    store.create_or_check({"x": 1}, seed=0, plan={"n_shards": 4}, package_version="0")
+def commit(store, shard_id, size=100):
+    store.location.write_json(schema.shard_commit(shard_id), {"shard_id": shard_id, "n_frames": 5, "bytes": size,
+                                                              "checksums": {}, "timings": {"total": 1.0}})
+
+
+@pytest.fixture(scope="module")
+def s3_endpoint():
+    with moto_server() as endpoint:
+        yield endpoint
+
+
+@pytest.mark.parametrize("where", ["local", "s3"])
+def test_index_settles_what_the_driver_knew_and_only_the_rest_is_read(tmp_path, where, request):
+    if where == "s3":
+        request.getfixturevalue("s3_endpoint")
+    store = RunStore(str(tmp_path) if where == "local" else f"s3://runs/{tmp_path.name}")
+    store.create_or_check({"x": 1}, seed=0, plan={"n_shards": 6}, package_version="0")
     for shard_id in (0, 1):
-        store.location.write_json(schema.shard_commit(shard_id), {"shard_id": shard_id, "n_frames": 5, "bytes": 100,
-                                                                  "checksums": {}, "timings": {"total": 1.0}})
-    store.write_index(store.shard_states())
-    store.location.write_json(schema.shard_commit(2), {"shard_id": 2, "n_frames": 5, "bytes": 50, "checksums": {},
-                                                       "timings": {"total": 1.0}})  # after the index
-    store.location.remove(schema.shard_commit(0))  # the index alone answers for indexed shards
+        commit(store, shard_id)
+    store.record_failure(2, "ValueError: broken mesh", "", 0.5)
+    states = store.shard_states()
+    assert [s.state for s in states] == ["committed", "committed", "failed", "pending", "pending", "pending"]
+    store.write_index(states, n_shards=6, unsettled_from=4, in_flight=[3])  # 3 in flight, 4 and 5 not submitted
+    for shard_id in (0, 1):  # indexed: never read again (commit records are immutable)
+        store.location.remove(schema.shard_commit(shard_id))
+    store.location.remove(schema.shard_failure(2))  # settled as failed until a driver resubmits it
+    commit(store, 3, size=50)  # the shard in flight commits, and a later one
+    commit(store, 5, size=50)
     status = store.status()
-    assert status["committed"] == 3 and status["pending"] == [3]
-    assert status["frames"] == 15 and status["bytes"] == 250 and status["task_seconds"] == 3.0
+    assert status["committed"] == 4 and status["failed"] == {2: "ValueError: broken mesh"} and status["pending"] == [4]
+    assert status["frames"] == 20 and status["bytes"] == 300 and status["task_seconds"] == 4.0
+    store.write_index(store.shard_states(), n_shards=6, unsettled_from=2)  # a new driver resubmits from shard 2
+    commit(store, 2)
+    assert store.status()["committed"] == 5
