@@ -20,6 +20,7 @@ from pathlib import Path
 from hydra import compose, initialize_config_dir
 
 from jobs.common import CONF_DIR
+from storage.shards import format_megabytes, megabytes_per_frame
 
 VIEWS = int(os.environ.get("BENCH_GEN_VIEWS", "25"))
 SHARDS = int(os.environ.get("BENCH_GEN_SHARDS", "8"))
@@ -159,8 +160,10 @@ def main() -> None:
               f"{write / two['frames_this_run'] * 1000:.1f} ms/frame")
         ours = two["bytes"] / two["frames"]
         bop = bop_bytes_per_frame(str(tmp / "two"), tmp)
-        print(f"  bytes on disk: {ours / 1e6:.2f} MB/frame in the run store (lossless, float32 xyz, bit-plane masks) "
-              f"vs {bop / 1e6:.2f} MB/frame as BOP files (JPEG rgb, PNG depth/masks/xyz) -> {ours / bop:.2f}x")
+        print(f"  bytes on disk: {ours / 1e6:.2f} MB/frame in the run store (JPEG rgb, the export's 16-bit xyz/normals, "
+              f"bit-plane masks) vs {bop / 1e6:.2f} MB/frame as BOP files (JPEG rgb, PNG depth/masks/xyz/normals) "
+              f"-> {ours / bop:.2f}x (target <= 1.0 MB/frame)")
+        print(f"  per array: {format_megabytes(megabytes_per_frame(records))} per frame")
         memory = memory_over_shard(tmp)
         samples = memory["samples"]
         print(f"\none worker, one shard of {samples[-1][0] if samples else 0} frames (render=fast, 3 + 2 objects, 640 x 480): "

@@ -10,6 +10,7 @@ import json
 import sys
 
 from storage.runstore import RunStore, read_sweep
+from storage.shards import format_megabytes, megabytes_per_frame
 
 
 def format_status(status: dict) -> str:
@@ -19,6 +20,8 @@ def format_status(status: dict) -> str:
              f"  frames     {status['frames']}",
              f"  bytes      {status['bytes'] / 1e6:.1f} MB ({status['bytes'] / max(status['frames'], 1) / 1e6:.2f} MB/frame)",
              f"  throughput {status['frames_per_task_second']:.2f} frames per task-second"]
+    if status.get("mb_per_frame"):
+        lines.insert(4, f"  per frame  {format_megabytes(status['mb_per_frame'])}")
     for shard_id, reason in sorted(status["failed"].items()):
         lines.append(f"  failed shard {shard_id}: {reason}")
     if status["pending"]:
@@ -71,7 +74,10 @@ def main(argv: list[str] | None = None) -> None:
             status = sweep_status(args.run, sweep)
             print(json.dumps(status, indent=1) if args.json else format_sweep(status))
             sys.exit(1 if status["total"]["failed"] else 0)
-        status = RunStore(args.run).status()
+        store = RunStore(args.run)
+        states = store.shard_states()
+        status = store.status(states)
+        status["mb_per_frame"] = megabytes_per_frame(s.record for s in states if s.state == "committed")
     except (FileNotFoundError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)

@@ -20,16 +20,36 @@ Run directory::
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import Callable, Mapping, Optional
 
+import imagecodecs.numcodecs
+import numcodecs
 import numpy as np
+import zarr
 from numcodecs import blosc
 from zarr.codecs import BloscCodec, BloscShuffle
+from zarr.codecs.numcodecs import _NumcodecsArrayBytesCodec
+from zarr.errors import ZarrUserWarning
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+# What each version changed; a reader refuses other versions naming what differs (never misreads).
+FORMAT_CHANGES = {
+    1: "xyz as float32 metres, rgb as raw bytes, no normal channel",
+    2: "xyz and normal stored as the BOP export's 16-bit values, rgb as JPEG (default), PNG or raw (storage.rgb)",
+}
 DEPTH_SCALE_MM = 0.1  # stored depth * 0.1 = millimetres (BOP PBR's depth_scale); max 6.5535 m
 MAX_DEPTH_M = 65535 * DEPTH_SCALE_MM / 1000.0
+
+def check_format(version, where: str) -> None:
+    """Refuse a store of another format version, naming what it holds and what this code reads."""
+    if version != FORMAT_VERSION:
+        held = FORMAT_CHANGES.get(version, "unknown to this code")
+        raise ValueError(f"{where}: format version {version} ({held}); this code reads {FORMAT_VERSION} "
+                         f"({FORMAT_CHANGES[FORMAT_VERSION]}). Generate the run again into a new run_dir, or read it "
+                         f"with the poseforge version that wrote it")
+
 
 RUN_JSON = "run.json"
 LOCKS = "driver"
@@ -73,6 +93,44 @@ def compressor(codec: str = DEFAULT_CODEC, clevel: int = DEFAULT_CLEVEL) -> Blos
     """Blosc with byte shuffle. Measured on demo frames against bit-shuffle: xyz maps and bit
     planes compress 2-3x faster and xyz maps 10-20 % smaller with either codec; lz4 depth too."""
     return BloscCodec(cname=codec, clevel=clevel, shuffle=BloscShuffle.shuffle)
+
+
+RGB_ENCODINGS = ("jpeg", "png", "raw")
+DEFAULT_RGB, DEFAULT_JPEG_QUALITY = "jpeg", 95  # BOP's PBR sets ship JPEG; the export's default quality
+
+
+class _ImageCodec(_NumcodecsArrayBytesCodec):
+    """An imagecodecs numcodecs codec as a zarr v3 array -> bytes codec (one frame per chunk)."""
+
+    def __init__(self, **codec_config):
+        with warnings.catch_warnings():  # "not in the Zarr v3 specification": these arrays are read by us
+            warnings.simplefilter("ignore", ZarrUserWarning)
+            super().__init__(**codec_config)
+
+
+class JpegCodec(_ImageCodec, codec_name="imagecodecs_jpeg"):
+    """imagecodecs' JPEG (libjpeg-turbo): a chunk is a plain JPEG file (at ``level`` = quality and
+    4:2:0, the bytes OpenCV writes at that quality)."""
+
+
+class PngCodec(_ImageCodec, codec_name="imagecodecs_png"):
+    """imagecodecs' PNG (libpng), lossless."""
+
+
+for _codec in (JpegCodec, PngCodec):
+    numcodecs.register_codec(getattr(imagecodecs.numcodecs, _codec.__name__[:-5]))
+    zarr.registry.register_codec(_codec.codec_name, _codec)
+
+
+def rgb_serializer(rgb: str, jpeg_quality: int = DEFAULT_JPEG_QUALITY):
+    """The zarr serializer of the rgb array for ``storage.rgb`` (None: raw bytes, compressed by Blosc)."""
+    if rgb == "jpeg":
+        return JpegCodec(level=int(jpeg_quality))
+    if rgb == "png":
+        return PngCodec()
+    if rgb != "raw":
+        raise ValueError(f"storage.rgb: '{rgb}' is not one of {RGB_ENCODINGS}")
+    return None
 
 
 # Write every chunk, even one equal to the fill value: zarr's test for such chunks cost more
@@ -185,15 +243,17 @@ def depth_from_stored(stored: np.ndarray) -> np.ndarray:
 
 
 XYZ_LEVELS = 65534  # coded value = 1 + round(XYZ_LEVELS * normalised), 0 = no value
+XYZ_RESOLUTION_M = 0.5 * 0.5 / XYZ_LEVELS  # half a step for objects up to 0.5 m across (2.5e-6 m x size / 0.5 m)
 
 
 def encode_xyz(xyz_m: np.ndarray, owner: np.ndarray, lo_mm: np.ndarray, size_mm: np.ndarray) -> np.ndarray:
     """(h, w, 3) uint16 xyz file values: canonical coordinates ``xyz_m`` (metres) normalised by the
-    base object's bbox (``lo_mm``, ``size_mm``) where ``owner``, else 0."""
+    base object's bbox (``lo_mm``, ``size_mm``: (3,), or (h, w, 3) per pixel) where ``owner``, else 0."""
     scale = XYZ_LEVELS * 1000.0 / np.maximum(np.asarray(size_mm, np.float64), 1e-9)
     offset = 1.0 - np.asarray(lo_mm, np.float64) * scale / 1000.0
     out = np.zeros(owner.shape + (3,), np.uint16)
-    values = xyz_m[owner].astype(np.float64) * scale + offset
+    values = xyz_m[owner].astype(np.float64) * np.broadcast_to(scale, xyz_m.shape)[owner] \
+        + np.broadcast_to(offset, xyz_m.shape)[owner]
     out[owner] = np.clip(np.rint(values), 1, XYZ_LEVELS + 1)
     return out
 
@@ -205,6 +265,43 @@ def decode_xyz(coded: np.ndarray, lo_mm: np.ndarray, size_mm: np.ndarray) -> tup
     return np.where(has[..., None], xyz, 0.0).astype(np.float32), has
 
 
+def xyz_normalisation(model) -> dict:
+    """{"min", "size"} (mm, lists of 3) of a canonical ``ObjectModel``'s bbox: what codes its xyz values
+    in the store and in the BOP export's xyz maps (``models/xyz_normalisation.json``)."""
+    return {"min": [float(v) for v in model.info.min * 1000.0], "size": [float(v) for v in model.info.size * 1000.0]}
+
+
+def instance_normalisation(context: FrameContext) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per instance id k (rows 0..max id): (min (K, 3), size (K, 3) mm, has (K,) bool) of the xyz
+    normalisation of its object; only targets have one (the export writes xyz maps of targets)."""
+    n = max((gt.instance_id for gt in context.instances), default=0) + 1
+    lo, size, has = np.zeros((n, 3)), np.ones((n, 3)), np.zeros(n, bool)
+    for gt in context.instances:
+        norm = (context.normalisation or {}).get(gt.obj_id) if gt.is_target else None
+        if norm is not None:
+            lo[gt.instance_id], size[gt.instance_id], has[gt.instance_id] = norm["min"], norm["size"], True
+    return lo, size, has
+
+
+def xyz_to_store(xyz_m: np.ndarray, context: FrameContext) -> np.ndarray:
+    """A frame's (H, W, 3) float xyz map -> the export's 16-bit values (``encode_xyz``) at every pixel
+    of a target, by its object's normalisation; refuses coordinates the format cannot hold."""
+    lo, size, has = instance_normalisation(context)
+    index = np.minimum(context.instance, len(has) - 1)
+    owner = has[index] & (context.instance < len(has))
+    stray = xyz_m.any(axis=-1) & ~owner
+    if stray.any():
+        ids = sorted({int(i) for i in np.unique(context.instance[stray])})
+        raise ValueError(f"{context.where}: xyz values at {int(stray.sum())} pixels of instances {ids} that have no "
+                         f"xyz normalisation (only targets of the objects store have one)")
+    return encode_xyz(xyz_m, owner, lo[index], size[index])
+
+
+def xyz_from_store(coded: np.ndarray, context: FrameContext) -> np.ndarray:
+    """Inverse of ``xyz_to_store``: (H, W, 3) float32 metres, 0 off targets."""
+    lo, size, has = instance_normalisation(context)
+    index = np.minimum(context.instance, len(has) - 1)
+    return decode_xyz(coded, lo[index], size[index])[0]
 
 
 NORMAL_LEVELS = 65534  # coded value = 1 + round(NORMAL_LEVELS * (n + 1) / 2), 0 = no value
@@ -239,11 +336,12 @@ FRAME_CHANNELS = (
             to_store=lambda depth, context: depth_to_stored(depth, context.where),
             from_store=lambda stored, context: depth_from_stored(stored), resolution=0.5 * DEPTH_SCALE_MM / 1000.0),
     Channel("instance", "instance", ArraySpec("uint16", ("H", "W"), "0 = background, k = instance k of the scene", True)),
-    Channel("xyz", "xyz", ArraySpec("float32", ("H", "W", 3),
-                                    "canonical-model coordinates of the surface seen, metres; 0 off objects", True),
-            BopFiles("xyz", "gt", "coded", 3), check="xyz",
-            to_bop=lambda values, gt: encode_xyz(values, gt.owner, gt.norm_min, gt.norm_size),
-            from_bop=lambda coded, gt: None if gt.norm_min is None else decode_xyz(coded, gt.norm_min, gt.norm_size)),
+    Channel("xyz", "xyz", ArraySpec("uint16", ("H", "W", 3), "canonical-model coordinates of the surface seen, "
+                                    "coded as xyz/ files (encode_xyz, the object's normalisation); 0 off targets", True),
+            BopFiles("xyz", "gt", "coded", 3), check="xyz", to_store=xyz_to_store, from_store=xyz_from_store,
+            to_bop=lambda stored, gt: owned(stored, gt),
+            from_bop=lambda coded, gt: None if gt.norm_min is None else decode_xyz(coded, gt.norm_min, gt.norm_size),
+            resolution=XYZ_RESOLUTION_M),
     Channel("amodal_bits", "amodal_bits", ArraySpec("uint64", ("H", "W"),
                                                     "bit k-1: instance k's full silhouette (cropped to the image)", True),
             BopFiles("mask", "gt", "mask"), check="mask"),
@@ -254,7 +352,7 @@ FRAME_CHANNELS = (
                                           "surface seen, coded 1 + round(65534 (n + 1) / 2); 0 off objects", True),
             BopFiles("normal", "gt", "coded", 3), check="normal",
             to_store=lambda normal, context: encode_normal(normal),
-            from_store=lambda coded, context: decode_normal(coded)[0], to_bop=owned,
+            from_store=lambda coded, context: decode_normal(coded)[0], to_bop=lambda stored, gt: owned(stored, gt),
             from_bop=lambda coded, gt: decode_normal(coded), resolution=1.0 / NORMAL_LEVELS),
     Channel("K", "K", ArraySpec("float64", (3, 3), "camera matrix, pixels", False)),
     Channel("T_w2c", "T_w2c", ArraySpec("float64", (4, 4), "world -> camera (OpenCV axes), metres", False)),
@@ -262,6 +360,7 @@ FRAME_CHANNELS = (
     Channel("view_index", None, ArraySpec("int32", (), "view within its scene", False)),
 )
 CHANNELS = {channel.name: channel for channel in FRAME_CHANNELS}
+RGB_CHANNEL = "rgb"  # the channel ``storage.rgb`` encodes
 FRAME_ARRAYS = {channel.name: channel.spec for channel in FRAME_CHANNELS}
 IMAGE_CHANNELS = tuple(c for c in FRAME_CHANNELS if c.spec.per_frame_chunk)
 BOP_CHANNELS = tuple(c for c in FRAME_CHANNELS if c.bop is not None)

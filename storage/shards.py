@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import time
 import zlib
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from typing import Any
 
 import numpy as np
@@ -18,6 +18,24 @@ import zarr
 from factory.frame import Frame, InstanceGT
 from storage import schema
 from storage.location import Location
+from storage.objects_store import StoredObject
+
+
+def megabytes_per_frame(records) -> dict[str, float]:
+    """MB per frame of each frame channel at rest, largest first, over the commit records of committed
+    shards (their ``array_bytes``); records without it (older runs) are left out."""
+    records = [r for r in records if "array_bytes" in r]
+    frames = sum(int(r["n_frames"]) for r in records)
+    totals: dict[str, int] = {}
+    for record in records:
+        for name, size in record["array_bytes"].items():
+            totals[name] = totals.get(name, 0) + int(size)
+    return {name: size / frames / 1e6 for name, size in sorted(totals.items(), key=lambda kv: -kv[1])} if frames else {}
+
+
+def format_megabytes(per_array: dict[str, float]) -> str:
+    """'2.61 MB: xyz 1.40, rgb 0.87, ...' of ``megabytes_per_frame``'s figures."""
+    return f"{sum(per_array.values()):.2f} MB: " + ", ".join(f"{name} {mb:.3f}" for name, mb in per_array.items())
 
 
 class Checksum:
@@ -53,10 +71,16 @@ class ShardWriter:
 
     def __init__(self, location: Location, shard_id: int, n_frames: int, height: int, width: int,
                  attrs: dict[str, Any] | None = None, codec: str = schema.DEFAULT_CODEC,
-                 clevel: int = schema.DEFAULT_CLEVEL, attempt: str | None = None):
+                 clevel: int = schema.DEFAULT_CLEVEL, attempt: str | None = None, rgb: str = schema.DEFAULT_RGB,
+                 jpeg_quality: int = schema.DEFAULT_JPEG_QUALITY, normalisation: Mapping[int, dict] | None = None):
+        """``rgb``: how the rgb array is encoded (``schema.RGB_ENCODINGS``; jpeg at ``jpeg_quality``).
+        ``normalisation``: target obj_id -> {"min", "size"} mm of the canonical bbox that codes its
+        xyz values (None: read from the run's objects store, as the BOP export does)."""
         self.location, self.shard_id, self.n_frames = location, shard_id, n_frames
         self.height, self.width, self.codec, self.clevel = height, width, codec, clevel
         self.attempt = attempt
+        self.normalisation: dict[int, dict] = {}
+        self._given_normalisation = normalisation
         self.path = schema.shard_group(shard_id, attempt)
         if attempt is None:
             location.remove(schema.shard_commit(shard_id))
@@ -64,16 +88,22 @@ class ShardWriter:
         self.group = zarr.open_group(location.zarr_store(self.path), mode="w")
         self.group.attrs.update({"format_version": schema.FORMAT_VERSION, "shard_id": shard_id,
                                  "n_frames": n_frames, "height": height, "width": width,
-                                 "depth_scale_mm": schema.DEPTH_SCALE_MM, **(attrs or {})})
+                                 "depth_scale_mm": schema.DEPTH_SCALE_MM, "rgb": rgb,
+                                 "jpeg_quality": int(jpeg_quality), **(attrs or {})})
         self.images = {}
         self.hashers = {}
+        self.lossy = set()  # arrays whose decoded bytes differ from those written: hashed as read back
         for channel in schema.IMAGE_CHANNELS:
             shape = channel.spec.frame_shape(height, width)
+            serializer = schema.rgb_serializer(rgb, jpeg_quality) if channel.name == schema.RGB_CHANNEL else None
+            codecs = {"compressors": schema.compressor(codec, clevel)} if serializer is None else \
+                {"serializer": serializer, "compressors": None}
             self.images[channel.name] = self.group.create_array(
                 channel.name, shape=(n_frames, *shape), chunks=(1, *shape), dtype=channel.spec.dtype,
-                compressors=schema.compressor(codec, clevel), fill_value=0, config=schema.WRITE_CONFIG,
-                attributes={"unit": channel.spec.unit})
+                fill_value=0, config=schema.WRITE_CONFIG, attributes={"unit": channel.spec.unit}, **codecs)
             self.hashers[channel.name] = Checksum()
+            if channel.name == schema.RGB_CHANNEL and rgb == "jpeg":
+                self.lossy.add(channel.name)
         self.small: dict[str, list] = {c.name: [] for c in schema.FRAME_CHANNELS if not c.spec.per_frame_chunk}
         self.rows: dict[str, list] = {name: [] for name in schema.INSTANCE_ARRAYS}
         self.count = 0
@@ -90,7 +120,7 @@ class ShardWriter:
             raise TypeError(f"ShardWriter.add needs the keyword(s) {missing} (channels that are not Frame fields)")
         start = time.perf_counter()
         context = schema.FrameContext(f"shard {self.shard_id} frame {self.count}", frame.instance,
-                                      tuple(frame.instances))
+                                      tuple(frame.instances), self._frame_normalisation(frame.instances))
         for channel in schema.FRAME_CHANNELS:
             value = keywords[channel.name] if channel.field is None else getattr(frame, channel.field)
             if channel.to_store is not None:
@@ -99,7 +129,7 @@ class ShardWriter:
                 array = self.images[channel.name]
                 data = np.ascontiguousarray(value, dtype=array.dtype)
                 array[self.count] = data
-                self.hashers[channel.name].update(data)
+                self.hashers[channel.name].update(array[self.count] if channel.name in self.lossy else data)
             else:
                 self.small[channel.name].append(value)
         for gt in frame.instances:
@@ -108,11 +138,25 @@ class ShardWriter:
         self.count += 1
         self.write_seconds += time.perf_counter() - start
 
+    def _frame_normalisation(self, gts) -> dict[int, dict]:
+        """The xyz normalisation of the frame's targets (looked up once per object)."""
+        for gt in gts:
+            if gt.is_target and gt.obj_id not in self.normalisation:
+                if self._given_normalisation is not None:
+                    if gt.obj_id not in self._given_normalisation:
+                        raise ValueError(f"shard {self.shard_id}: no xyz normalisation given for target obj_id "
+                                         f"{gt.obj_id}")
+                    self.normalisation[gt.obj_id] = self._given_normalisation[gt.obj_id]
+                else:
+                    self.normalisation[gt.obj_id] = schema.xyz_normalisation(StoredObject(self.location, gt.obj_id).model)
+        return self.normalisation
+
     def commit(self, *, seed: int, timings: dict[str, float] | None = None, extra: dict | None = None) -> dict:
         """Write the tables and then the commit record; returns the record (the task's manifest)."""
         if self.count != self.n_frames:
             raise ValueError(f"shard {self.shard_id}: {self.count} frames written, {self.n_frames} planned")
         start = time.perf_counter()
+        self.group.attrs["xyz_normalisation"] = {str(k): v for k, v in sorted(self.normalisation.items())}
         checksums = {name: hasher.hexdigest() for name, hasher in self.hashers.items()}
         tables = [(name, schema.FRAME_ARRAYS[name], values) for name, values in self.small.items()]
         tables += [(f"instances/{name}", spec, self.rows[name]) for name, spec in schema.INSTANCE_ARRAYS.items()]
@@ -128,6 +172,7 @@ class ShardWriter:
         record = {"shard_id": self.shard_id, "format_version": schema.FORMAT_VERSION, "n_frames": self.count,
                   "n_instances": len(self.rows["frame"]), "checksums": checksums, "seed": seed,
                   "bytes": self.location.size_of(self.path),
+                  "array_bytes": {c.name: self.location.size_of(f"{self.path}/{c.name}") for c in schema.FRAME_CHANNELS},
                   "timings": {**(timings or {}), "write": self.write_seconds}, **(extra or {})}
         self.location.remove(schema.shard_failure(self.shard_id))
         if self.attempt is None:
@@ -150,13 +195,14 @@ class ShardReader:
         self.record = location.read_json(commit)
         path = schema.shard_group(shard_id, self.record.get("attempt"))
         self.group = zarr.open_group(location.zarr_store(path, read_only=True), mode="r")
-        version = self.group.attrs.get("format_version")
-        if version != schema.FORMAT_VERSION:
-            raise ValueError(f"{location.url_of(path)}: format version {version}, "
-                             f"this reader reads {schema.FORMAT_VERSION}")
+        schema.check_format(self.group.attrs.get("format_version"), location.url_of(path))
         self.shard_id = shard_id
         self.n_frames = int(self.record["n_frames"])
+        self.path = path
         self.height, self.width = int(self.group.attrs["height"]), int(self.group.attrs["width"])
+        self.rgb, self.jpeg_quality = str(self.group.attrs["rgb"]), int(self.group.attrs["jpeg_quality"])
+        self.normalisation = {int(k): v for k, v in self.group.attrs.get("xyz_normalisation", {}).items()}
+        self.location = location
         self._small = {c.name: self.group[c.name][...] for c in schema.FRAME_CHANNELS if not c.spec.per_frame_chunk}
         self.instances = {name: self.group[f"instances/{name}"][...] for name in schema.INSTANCE_ARRAYS}
         self._rows_of_frame = np.searchsorted(self.instances["frame"], np.arange(self.n_frames + 1))
@@ -174,6 +220,12 @@ class ShardReader:
         """One frame of one image array, as stored (depth in 0.1 mm)."""
         return self.group[name][index]
 
+    def encoded(self, name: str, index: int) -> bytes:
+        """The stored bytes of frame ``index`` of image array ``name`` (for rgb stored as JPEG: the JPEG file)."""
+        array = self.group[name]
+        key = array.metadata.chunk_key_encoding.encode_chunk_key((index,) + (0,) * (array.ndim - 1))
+        return self.location.read_bytes(f"{self.path}/{name}/{key}")
+
     def instance_gts(self, index: int) -> list[InstanceGT]:
         lo, hi = self._rows_of_frame[index], self._rows_of_frame[index + 1]
         names = [name for name in schema.INSTANCE_ARRAYS if name != "frame"]
@@ -187,11 +239,13 @@ class ShardReader:
         out.update((name, values[index].copy()) for name, values in self._small.items())
         return out
 
-    def stored_frames(self, block: int = READ_BLOCK) -> Iterator[dict[str, np.ndarray]]:
-        """Every frame's channels as at rest, in order; image arrays are read ``block`` frames per
-        zarr call (a sequential reader such as the export pays the per-call overhead once a block)."""
+    def stored_frames(self, skip: tuple[str, ...] = (), block: int = READ_BLOCK) -> Iterator[dict[str, np.ndarray]]:
+        """Every frame's channels as at rest, in order, but the image arrays named in ``skip``; image
+        arrays are read ``block`` frames per zarr call (a sequential reader such as the export pays
+        the per-call overhead once a block)."""
         for start in range(0, self.n_frames, block):
-            images = {c.name: self.group[c.name][start:start + block] for c in schema.IMAGE_CHANNELS}
+            images = {c.name: self.group[c.name][start:start + block] for c in schema.IMAGE_CHANNELS
+                      if c.name not in skip}
             for index in range(start, min(start + block, self.n_frames)):
                 out = {name: values[index - start] for name, values in images.items()}
                 out.update((name, values[index].copy()) for name, values in self._small.items())
@@ -200,7 +254,8 @@ class ShardReader:
     def decode(self, stored: dict[str, np.ndarray], index: int) -> Frame:
         """The ``Frame`` of frame ``index`` from its stored channels (``stored``)."""
         gts = self.instance_gts(index)
-        context = schema.FrameContext(f"shard {self.shard_id} frame {index}", stored["instance"], tuple(gts))
+        context = schema.FrameContext(f"shard {self.shard_id} frame {index}", stored["instance"], tuple(gts),
+                                      self.normalisation)
         fields = {c.field: stored[c.name] if c.from_store is None else c.from_store(stored[c.name], context)
                   for c in schema.FRAME_CHANNELS if c.field is not None}
         return Frame(**fields, instances=gts)

@@ -102,15 +102,22 @@ def _image_file(channel: schema.Channel, value: np.ndarray, config: BopExportCon
     return encode_image(value, ".png")
 
 
+def copies_rgb(reader, config: BopExportConfig) -> bool:
+    """Does the export copy the stored rgb bytes? When the store holds JPEG at the export's quality:
+    they are the bytes encoding the rendered image would give (same libjpeg-turbo, quality, 4:2:0)."""
+    return config.rgb_format == "jpg" and reader.rgb == "jpeg" and reader.jpeg_quality == config.jpeg_quality
+
+
 def export_shard(root: Path, reader, config: BopExportConfig, *, dataset_name: str, date: str,
                  normalisation: Optional[Mapping[int, dict]] = None) -> dict:
     """Write the committed shard of ``reader`` (a ``storage.shards.ShardReader``) as scene folder
     ``split/<shard_id:06d>`` of the BOP dataset at ``root``; returns its export record.
 
     Every channel of ``schema.BOP_CHANNELS`` is written: per-image files from the stored arrays
-    (depth is the stored uint16 as is: 0.1 mm steps = BOP's PBR depth_scale), gt masks from the
-    stored bit planes, coded files (xyz/, normal/) by their channel's kernel; gt_info is the store's table
-    (computed once, at render time). The scene is assembled in ``root/.partial`` and renamed into
+    (depth is the stored uint16 as is: 0.1 mm steps = BOP's PBR depth_scale; rgb stored as JPEG at
+    the export's quality is copied, see ``copies_rgb``), gt masks from the stored bit planes, coded
+    files (xyz/, normal/) from the stored 16-bit values on the gt's pixels; gt_info is the store's
+    table (computed once, at render time). The scene is assembled in ``root/.partial`` and renamed into
     place whole. ``normalisation``: base obj_id -> {"min", "size"} mm (``models/xyz_normalisation.json``),
     needed when ``config.xyz``.
     """
@@ -131,10 +138,13 @@ def export_shard(root: Path, reader, config: BopExportConfig, *, dataset_name: s
     scene_camera, scene_gt, scene_gt_info = {}, {}, {}
     coco_images, coco_annotations, used = [], [], set()
     n_gt = 0
-    for im_id, stored in enumerate(reader.stored_frames()):
+    copied = (schema.RGB_CHANNEL,) if copies_rgb(reader, config) else ()
+    for im_id, stored in enumerate(reader.stored_frames(skip=copied)):
         height, width = stored["instance"].shape
         for channel in per_image:
-            (work / bop_file_name(channel, im_id, ext=ext)).write_bytes(_image_file(channel, stored[channel.name], config))
+            data = reader.encoded(channel.name, im_id) if channel.name in copied else \
+                _image_file(channel, stored[channel.name], config)
+            (work / bop_file_name(channel, im_id, ext=ext)).write_bytes(data)
         gts = frame_targets(reader.instance_gts(im_id))
         if len(gts) > MAX_INSTANCES:
             raise ValueError(f"shard {shard_id} frame {im_id}: {len(gts)} targets exceed {MAX_INSTANCES}")

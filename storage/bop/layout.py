@@ -265,8 +265,7 @@ def write_models(root: Path, canonical: Mapping[int, ObjectModel], variant_verti
             variants[bop_id] = {"base_obj_id": entry.base_obj_id, "variant_id": entry.variant_id, "name": entry.name}
             written.append(bop_id)
         if xyz:
-            lo, size = base.info.min * 1000.0, base.info.size * 1000.0
-            norm[entry.base_obj_id] = {"min": [float(v) for v in lo], "size": [float(v) for v in size]}
+            norm[entry.base_obj_id] = schema.xyz_normalisation(base)
     write_bop_json(root / MODELS_INFO, info)
     write_bop_json(root / VARIANTS_JSON, variants)
     if xyz:

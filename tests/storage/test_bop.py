@@ -210,12 +210,26 @@ def test_round_trip_equals_the_store(exported, run):
             index += 1
 
 
-def test_jpeg_export_is_close_to_the_store(exported_jpg, run):
-    data = bop.open_bop(exported_jpg / "train_pbr")  # a split folder opens too
-    stored = ShardReader(Location(run.url), 0).frame(1)
-    rgb = data.frame(1).rgb.astype(float)
-    psnr = 10 * np.log10(255.0 ** 2 / np.mean((rgb - stored.rgb) ** 2))
-    assert psnr > 30
+def test_export_writes_what_the_frames_as_rendered_give(exported_jpg, run):
+    """The store keeps only what the export needs, losslessly: every file is byte for byte what
+    exporting the rendered frames themselves (raw rgb, float depth, xyz and normals) writes, as the
+    export of the previous store encoding did; the JPEGs are the stored bytes, copied."""
+    scene = exported_jpg / "train_pbr/000000"
+    norm = bop.int_keys(json.loads((exported_jpg / bop.XYZ_NORMALISATION).read_text()), "norm")
+    for im_id, frame in enumerate(run.frames[0]):
+        assert (scene / f"rgb/{im_id:06d}.jpg").read_bytes() == encode_image(frame.rgb, ".jpg", jpeg_quality=95)
+        depth = schema.depth_to_stored(frame.depth, "frame")
+        assert (scene / f"depth/{im_id:06d}.png").read_bytes() == encode_image(depth, ".png")
+        for gt_id, g in enumerate(bop.frame_targets(frame.instances)):
+            name = f"{im_id:06d}_{gt_id:06d}.png"
+            assert (scene / "mask_visib" / name).read_bytes() == bop.mask_png(frame.visib_mask(g.instance_id))
+            window = bop.gt_window(g)
+            owner = frame.instance[window] == g.instance_id
+            xyz = schema.encode_xyz(frame.xyz[window], owner, np.asarray(norm[g.obj_id]["min"]),
+                                    np.asarray(norm[g.obj_id]["size"]))
+            assert (scene / "xyz" / name).read_bytes() == encode_image(xyz, ".png")
+            normal = np.where(owner[..., None], schema.encode_normal(frame.normal[window]), 0).astype(np.uint16)
+            assert (scene / "normal" / name).read_bytes() == encode_image(normal, ".png")
 
 
 def test_reader_is_a_picklable_frame_source(exported, run):

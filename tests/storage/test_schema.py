@@ -32,8 +32,11 @@ def exported(run, tmp_path_factory):
     return root
 
 
-def close(channel, back, value):
-    """Decoded ``back`` equals the frame's ``value`` up to the channel's stored resolution."""
+def close(channel, back, value, reader):
+    """Decoded ``back`` equals the frame's ``value`` up to the channel's stored resolution (rgb stored
+    as JPEG: the JPEG of the export's quality decoded)."""
+    if channel.name == schema.RGB_CHANNEL and reader.rgb == "jpeg":
+        value = decode_image(encode_image(value, ".jpg", jpeg_quality=reader.jpeg_quality), "rgb")
     if channel.resolution:
         return back.shape == value.shape and np.abs(back - value).max() <= channel.resolution * (1 + 1e-3) + 1e-7
     return np.array_equal(back, value)
@@ -73,7 +76,7 @@ def test_every_channel_is_written_checksummed_and_read_back(run):
         back = reader.frame(index)
         for channel in schema.FRAME_CHANNELS:
             if channel.field is not None:
-                assert close(channel, getattr(back, channel.field), getattr(frame, channel.field)), channel.name
+                assert close(channel, getattr(back, channel.field), getattr(frame, channel.field), reader), channel.name
             else:
                 assert channel.name in reader.stored(index)
 
@@ -100,7 +103,7 @@ def test_every_bop_channel_is_exported_and_read_back(run, exported):
                     assert np.array_equal(back.instance == b.instance_id, owned), channel.name
                     assert np.abs(read[owned] - value[owned]).max() < 1e-4 and owned.any(), channel.name
             else:
-                assert close(channel, read, value), channel.name
+                assert np.abs(read.astype(np.float64) - value).max() <= 1e-6, channel.name  # png rgb: exact
 
 
 @pytest.mark.parametrize("channel", schema.BOP_CHANNELS, ids=lambda c: c.name)

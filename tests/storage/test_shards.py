@@ -3,13 +3,14 @@ import pytest
 import zarr
 
 from storage import schema
+from storage.images import decode_image, encode_image
 from storage.location import Location
 from storage.shards import ShardReader, ShardWriter
-from tests.storage.synthetic_frames import random_frame
+from tests.storage.synthetic_frames import NORMALISATION, random_frame
 
 
-def write_shard(location, shard_id, frames, commit=True):
-    writer = ShardWriter(location, shard_id, len(frames), *frames[0].shape)
+def write_shard(location, shard_id, frames, commit=True, rgb="png"):
+    writer = ShardWriter(location, shard_id, len(frames), *frames[0].shape, normalisation=NORMALISATION, rgb=rgb)
     for i, frame in enumerate(frames):
         writer.add(frame, scene_index=i // 2, view_index=i % 2)
     return writer.commit(seed=7) if commit else None
@@ -25,7 +26,10 @@ def test_round_trip_through_reader_and_plain_zarr(tmp_path):
     for i, frame in enumerate(frames):
         back = reader.frame(i)
         assert np.array_equal(back.rgb, frame.rgb) and np.array_equal(back.instance, frame.instance)
-        assert np.array_equal(back.amodal_bits, frame.amodal_bits) and np.array_equal(back.xyz, frame.xyz)
+        assert np.array_equal(back.amodal_bits, frame.amodal_bits)
+        assert np.abs(back.xyz - frame.xyz).max() <= 0.1 / schema.XYZ_LEVELS / 2 + 1e-7  # half a step of 10 cm
+        assert np.array_equal(back.xyz == 0, frame.xyz == 0)
+        assert np.abs(back.normal - frame.normal).max() <= 1 / schema.NORMAL_LEVELS + 1e-7
         assert np.abs(back.depth - frame.depth).max() <= 0.5e-4 + 1e-7  # half a 0.1 mm step
         assert [g.obj_id for g in back.instances] == [g.obj_id for g in frame.instances]
         assert np.allclose(back.instances[1].T_m2c, frame.instances[1].T_m2c)
@@ -36,7 +40,48 @@ def test_round_trip_through_reader_and_plain_zarr(tmp_path):
     assert group.attrs["format_version"] == schema.FORMAT_VERSION
     assert group["rgb"].shape == (4, 24, 32, 3) and group["rgb"].chunks == (1, 24, 32, 3)
     assert group["depth"].dtype == np.uint16 and group["instances/T_m2c"].shape == (12, 4, 4)
+    targets = {g.obj_id for f in frames for g in f.instances if g.is_target}
+    assert group["xyz"].dtype == np.uint16
+    assert group.attrs["xyz_normalisation"] == {str(k): NORMALISATION[k] for k in sorted(targets)}
     assert reader.checksums() == record["checksums"]
+    assert set(record["array_bytes"]) == set(schema.CHANNELS) and all(record["array_bytes"].values())
+
+
+@pytest.mark.parametrize("rgb", schema.RGB_ENCODINGS)
+def test_rgb_encodings_and_their_checksums(tmp_path, rgb):
+    """png and raw give the pixels back; jpeg the JPEG the export would write (and its very bytes)."""
+    rng = np.random.default_rng(4)
+    frames = [random_frame(rng) for _ in range(2)]
+    location = Location(str(tmp_path))
+    record = write_shard(location, 0, frames, rgb=rgb)
+    reader = ShardReader(location, 0)
+    for i, frame in enumerate(frames):
+        if rgb == "jpeg":
+            jpeg = encode_image(frame.rgb, ".jpg", jpeg_quality=schema.DEFAULT_JPEG_QUALITY)
+            assert reader.encoded("rgb", i) == jpeg
+            assert np.array_equal(reader.frame(i).rgb, decode_image(jpeg, "jpeg"))
+        else:
+            assert np.array_equal(reader.frame(i).rgb, frame.rgb)
+    assert reader.checksums() == record["checksums"]  # of the decoded pixels, whatever the encoding
+
+
+def test_xyz_without_a_normalisation_is_refused(tmp_path):
+    frame = random_frame(np.random.default_rng(6))
+    distractor = frame.instances[-1]
+    assert not distractor.is_target
+    frame.xyz[frame.instance == distractor.instance_id] = 0.01
+    writer = ShardWriter(Location(str(tmp_path)), 0, 1, *frame.shape, normalisation=NORMALISATION)
+    with pytest.raises(ValueError, match=f"instances \\[{distractor.instance_id}\\] that have no xyz normalisation"):
+        writer.add(frame, scene_index=0, view_index=0)
+
+
+def test_a_shard_of_another_format_version_is_refused_by_name(tmp_path):
+    location = Location(str(tmp_path))
+    write_shard(location, 0, [random_frame(np.random.default_rng(7))])
+    group = zarr.open_group(str(tmp_path / schema.shard_group(0)), mode="r+")
+    group.attrs["format_version"] = 1
+    with pytest.raises(ValueError, match="format version 1 .*xyz as float32.*reads 2"):
+        ShardReader(location, 0)
 
 
 def test_uncommitted_shard_is_invisible_and_rewritten(tmp_path):
@@ -53,7 +98,7 @@ def test_uncommitted_shard_is_invisible_and_rewritten(tmp_path):
 def test_writer_refuses_wrong_counts_and_deep_depth(tmp_path):
     rng = np.random.default_rng(2)
     location = Location(str(tmp_path))
-    writer = ShardWriter(location, 0, 2, 24, 32)
+    writer = ShardWriter(location, 0, 2, 24, 32, normalisation=NORMALISATION)
     writer.add(random_frame(rng), scene_index=0, view_index=0)
     with pytest.raises(ValueError, match="1 frames written, 2 planned"):
         writer.commit(seed=0)
@@ -81,11 +126,12 @@ def test_codec_changes_bytes_at_rest_but_not_checksums(tmp_path):
     records = {}
     for codec in schema.CODECS:
         location = Location(str(tmp_path / codec))
-        writer = ShardWriter(location, 0, len(frames), *frames[0].shape, codec=codec, clevel=3)
+        writer = ShardWriter(location, 0, len(frames), *frames[0].shape, codec=codec, clevel=3,
+                             normalisation=NORMALISATION)
         for i, frame in enumerate(frames):
             writer.add(frame, scene_index=0, view_index=i)
         records[codec] = writer.commit(seed=0)
-        blosc = zarr.open_group(str(tmp_path / codec / schema.shard_group(0)), mode="r")["rgb"].metadata.codecs[-1]
+        blosc = zarr.open_group(str(tmp_path / codec / schema.shard_group(0)), mode="r")["depth"].metadata.codecs[-1]
         assert blosc.cname.value == codec
         assert ShardReader(location, 0).checksums() == records[codec]["checksums"]
     assert records["lz4"]["checksums"] == records["zstd"]["checksums"]
