@@ -4,9 +4,13 @@ Targets: the household set, drawn with replacement; distractors: pybullet_data m
 primitives, rescaled to a 6-15 cm diameter. Each scene is dropped twice, identically: with a
 cold ``ShapeCache`` (collision geometry computed from the meshes, the first scene of a task:
 the baseline) and with a warm one (every later scene of a task). Target: < 2 s per scene.
+The 20 + 10 piles (BENCH_PHYSICS_PILES, default 10) print the distribution of steps and
+seconds, and are dropped again with a lower step cap (BENCH_PHYSICS_CAP, default 1200 of
+2400): which rest states it would change and how many bodies it would drop as not settled.
 """
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -15,6 +19,9 @@ from factory.objects.distractors import distractor_objects
 from factory.objects.household import household_objects
 from factory.physics import BodySpec, PhysicsConfig, ShapeCache, drop
 from factory.rng import derive_rng
+
+N_PILES = int(os.environ.get("BENCH_PHYSICS_PILES", "10"))  # 20 + 10 scenes, with and without the recipe's cap
+LOWER_CAP = int(os.environ.get("BENCH_PHYSICS_CAP", "1200"))  # a lower physics.max_steps, to see what it would change
 
 
 def scene_bodies(targets, distractors, n_targets: int, n_distractors: int, *, rng: np.random.Generator) -> list[BodySpec]:
@@ -29,9 +36,10 @@ def scene_bodies(targets, distractors, n_targets: int, n_distractors: int, *, rn
     return bodies
 
 
-def run_case(targets, distractors, n_targets: int, n_distractors: int, cfg: PhysicsConfig, n_scenes: int) -> None:
+def run_case(targets, distractors, n_targets: int, n_distractors: int, cfg: PhysicsConfig, n_scenes: int) -> list:
+    """Drop ``n_scenes`` scenes cold and warm; prints the figures, returns the warm results."""
     warm_cache = ShapeCache()
-    cold_s, warm_s, geometry_s, steps, summaries = [], [], [], [], []
+    cold_s, warm_s, geometry_s, results = [], [], [], []
     for scene in range(n_scenes):
         bodies = scene_bodies(targets, distractors, n_targets, n_distractors,
                               rng=derive_rng(0, "bench-physics-scene", n_targets, n_distractors, scene))
@@ -53,17 +61,30 @@ def run_case(targets, distractors, n_targets: int, n_distractors: int, cfg: Phys
         warm_s.append(time.perf_counter() - start)
         assert warm_cache.hull_builds + warm_cache.vhacd_runs == runs_before, "warm cache recomputed geometry"
         assert np.array_equal(cold.poses, warm.poses), "cache changed the result"
-        steps.append(warm.steps)
-        summaries.append(warm.summary())
+        results.append(warm)
     cold_med, warm_med = float(np.median(cold_s)), float(np.median(warm_s))
-    label = f"{n_targets} targets + {n_distractors} distractors, collision={cfg.collision}"
+    steps = [r.steps for r in results]
+    label = f"{n_targets} targets + {n_distractors} distractors, collision={cfg.collision}, max_steps={cfg.max_steps}"
     print(f"{label}: cold cache {cold_med:.2f} s/scene (baseline) | warm cache {warm_med:.2f} s/scene "
-          f"(min {min(warm_s):.2f}, max {max(warm_s):.2f}) | cold/warm {cold_med / warm_med:.2f}x | "
-          f"target < 2 s: {'met' if warm_med < 2.0 else 'MISSED'} (median of {n_scenes} scenes)", flush=True)
+          f"(mean {np.mean(warm_s):.2f}, p90 {np.percentile(warm_s, 90):.2f}, max {max(warm_s):.2f}) | "
+          f"cold/warm {cold_med / warm_med:.2f}x | target < 2 s: {'met' if warm_med < 2.0 else 'MISSED'} "
+          f"(median of {n_scenes} scenes)", flush=True)
     print(f"    geometry from meshes {np.median(geometry_s):.2f} s/scene; simulation "
-          f"{1000 * sum(warm_s) / sum(steps):.2f} ms/step, median {int(np.median(steps))} steps", flush=True)
-    for line in summaries:
-        print(f"    {line}", flush=True)
+          f"{1000 * sum(warm_s) / sum(steps):.2f} ms/step; steps median {int(np.median(steps))}, "
+          f"p90 {int(np.percentile(steps, 90))}, max {max(steps)}", flush=True)
+    for result in results:
+        print(f"    {result.summary()}", flush=True)
+    return results
+
+
+def compare_rest_states(full: list, capped: list, cap: int) -> None:
+    """Which scenes a lower step cap changed: those that had not settled by it; the rest are byte-identical."""
+    same = [np.array_equal(a.poses, b.poses) and np.array_equal(a.kept, b.kept) for a, b in zip(full, capped)]
+    later = [a.steps > cap for a in full]
+    print(f"    max_steps={cap}: {sum(same)} of {len(same)} scenes byte-identical (rest poses and kept bodies); "
+          f"the {len(same) - sum(same)} changed are those needing more than {cap} steps: {same == [not x for x in later]}; "
+          f"bodies they drop as not settled: {sum(int(b.kept.sum() < a.kept.sum()) for a, b in zip(full, capped))} scenes "
+          f"lose {sum(int(a.kept.sum() - b.kept.sum()) for a, b in zip(full, capped))} bodies", flush=True)
 
 
 def _generator(state: dict) -> np.random.Generator:
@@ -78,7 +99,9 @@ def main() -> None:
     distractors = distractor_objects(n_random_urdfs=10)
     print(f"loaded {len(targets)} targets, {len(distractors)} distractors in {time.perf_counter() - start:.1f} s", flush=True)
     run_case(targets, distractors, 7, 6, PhysicsConfig(), 5)
-    run_case(targets, distractors, 20, 10, PhysicsConfig(), 5)
+    full = run_case(targets, distractors, 20, 10, PhysicsConfig(), N_PILES)
+    compare_rest_states(full, run_case(targets, distractors, 20, 10, PhysicsConfig(max_steps=LOWER_CAP), N_PILES),
+                        LOWER_CAP)
     run_case(targets, distractors, 7, 6, PhysicsConfig(collision="vhacd"), 2)
 
 

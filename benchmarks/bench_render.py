@@ -1,8 +1,9 @@
 """Scene and renderer speed on the embedded default at 640 x 480, per stage, one core.
 
-Baseline in the same run: pybullet's TinyRenderer ``getCameraImage`` (depth + segmentation
-only, no shadows, no amodal masks, no GT) on the same scene and cameras; and, for the adaptive
-shadow rays, the same views with a shadow ray per pixel.
+Baselines in the same run: pybullet's TinyRenderer ``getCameraImage`` (depth + segmentation
+only, no shadows, no amodal masks, no GT) on the same scene and cameras; the same views with
+Embree's primary rays (the renderer before the z-buffer); and, for the adaptive shadow rays,
+the same views with a shadow ray per pixel.
 """
 import dataclasses
 import os
@@ -52,6 +53,20 @@ def exact_shadows(scene, frames, seed: int) -> tuple[float, float]:
     return seconds / len(exact) * 1000, float(np.mean(wrong))
 
 
+def embree_reference(scene, frames, seed: int) -> tuple[float, float, float]:
+    """The same views with Embree's primary rays (``render(embree=True)``, the renderer before the
+    z-buffer): its primary-visibility ms/frame and whole-frame ms/frame, and the fraction of
+    pixels whose instance differs from the rasterised frames."""
+    timings: dict = {}
+    rng = derive_rng(seed, "bench-frames", 0)
+    start = time.perf_counter()
+    reference = [scene.renderer.render(scene.K, T, scene.width, scene.height, rng=rng, timings=timings, embree=True)
+                 for T in scene.views[1:]]
+    seconds = time.perf_counter() - start
+    differ = np.mean([(a.instance != b.instance).mean() for a, b in zip(frames, reference)])
+    return timings["visibility"] / len(reference) * 1000, seconds / len(reference) * 1000, float(differ)
+
+
 def bench_scene(targets, distractors, n_targets: int, n_distractors: int, seed: int, compare_exact: bool = False) -> dict:
     scene_cfg = SceneConfig(n_targets=n_targets, n_distractors=n_distractors)
     camera = CameraConfig(n_views=N_VIEWS + 1)  # the first view also loads the compiled kernels
@@ -76,7 +91,9 @@ def bench_scene(targets, distractors, n_targets: int, n_distractors: int, seed: 
         tiny.append(render_tiny(surfaces, scene.K, T_w2c, camera.width, camera.height)[2])
     n = len(frames)
     exact_ms, wrong = exact_shadows(scene, frames, seed) if compare_exact else (None, None)
-    return {"exact_ms": exact_ms, "exact_wrong": wrong, "build": build, "physics": physics, "first_ms": first * 1000,
+    embree_visibility_ms, embree_ms, embree_differ = embree_reference(scene, frames, seed)
+    return {"exact_ms": exact_ms, "exact_wrong": wrong, "embree_visibility_ms": embree_visibility_ms,
+            "embree_ms": embree_ms, "embree_differ": embree_differ, "build": build, "physics": physics, "first_ms": first * 1000,
             "per_frame_ms": render_seconds / n * 1000, "stages_ms": {k: v / n * 1000 for k, v in timings.items()},
             "tiny_ms": float(np.median(tiny)) * 1000, "kept": len(scene.objects), "summary": scene.drop_summary,
             "visible_targets": np.mean([sum(g.visib_fract > 0 for g in f.instances if g.is_target) for f in frames])}
@@ -97,6 +114,10 @@ def main() -> None:
         print(f"  physics per scene: {result['physics']:.2f} s; whole scene build (physics, views, BVH): {result['build']:.2f} s")
         print(f"  stages, ms/frame: {stages}")
         print(f"  full-GT frame: {result['per_frame_ms']:.0f} ms/frame/core  ({1000 / result['per_frame_ms']:.1f} frames/s/core)")
+        print(f"  primary visibility by Embree's rays instead (the renderer before the z-buffer, same views): "
+              f"{result['embree_visibility_ms']:.1f} ms vs {result['stages_ms']['visibility']:.1f}, whole frame "
+              f"{result['embree_ms']:.0f} ms -> {result['embree_ms'] / result['per_frame_ms']:.2f}x ours; instance maps "
+              f"differ on {100 * result['embree_differ']:.4f} % of pixels")
         with_scene = result['per_frame_ms'] + result['build'] * 1000 / DEFAULT_VIEWS
         print(f"  with its share of the scene build at {DEFAULT_VIEWS} views a scene: {with_scene:.0f} ms/frame/core")
         if n_targets == 7:

@@ -220,7 +220,7 @@ def test_bodies_that_roll_out_are_dropped_and_said():
 
 
 def test_a_step_cap_above_the_settling_step_changes_nothing():
-    """Lowering max_steps (as scene=bop_pbr does) leaves every drop that settles before it byte-identical."""
+    """max_steps is a pure cap: any cap at or above the settling step leaves the drop byte-identical."""
     bodies = small_bodies()
     full = drop(bodies, PhysicsConfig(), rng=np.random.default_rng(5))
     assert full.settled and full.steps < PhysicsConfig().max_steps
