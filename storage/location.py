@@ -13,9 +13,11 @@ record that never shows up). Every listing is one request series against the sto
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import uuid
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -25,10 +27,9 @@ import zarr
 from fsspec.implementations.local import LocalFileSystem
 
 
-def write_atomic(path: str | Path, data: bytes) -> None:
-    """Write a local file whole or not at all: a uniquely named temp file in the same folder,
-    fsynced, then renamed over ``path`` (readers and concurrent writers never see a partial file)."""
-    path = Path(path)
+@contextlib.contextmanager
+def _temp_beside(path: Path, data: bytes) -> Iterator[Path]:
+    """A uniquely named temp file holding ``data``, fsynced, in ``path``'s folder; removed on exit."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex}")
     try:
@@ -36,28 +37,28 @@ def write_atomic(path: str | Path, data: bytes) -> None:
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
-        os.replace(tmp, path)
+        yield tmp
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def write_atomic(path: str | Path, data: bytes) -> None:
+    """Write a local file whole or not at all: a temp file in the same folder renamed over
+    ``path`` (readers and concurrent writers never see a partial file)."""
+    path = Path(path)
+    with _temp_beside(path, data) as tmp:
+        os.replace(tmp, path)
 
 
 def _link_exclusive(path: Path, data: bytes) -> bool:
-    """Create local file ``path`` whole with ``data`` unless it exists: write a temp file, then
-    hard-link it to ``path`` (``link`` fails when ``path`` exists, like ``O_EXCL``, and readers
-    never see a partial file)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex}")
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.link(tmp, path)
-        return True
-    except FileExistsError:
-        return False
-    finally:
-        tmp.unlink(missing_ok=True)
+    """Create local file ``path`` whole with ``data`` unless it exists: a temp file hard-linked to
+    ``path`` (``link`` fails when ``path`` exists, like ``O_EXCL``; readers never see a partial file)."""
+    with _temp_beside(path, data) as tmp:
+        try:
+            os.link(tmp, path)
+        except FileExistsError:
+            return False
+    return True
 
 
 async def _s3_names(fs, path: str, prefix: str, start_after: str) -> list[str]:
