@@ -229,8 +229,8 @@ def _is_closed_manifold(faces: np.ndarray) -> bool:
     counts = np.bincount(inverse.reshape(-1), minlength=len(edges))
     if not (counts == 2).all():
         return False
-    directed = faces.astype(np.int64) * (int(faces.max()) + 1) + np.roll(faces, -1, axis=1)
-    return len(np.unique(directed)) == directed.size
+    directed = np.sort((faces.astype(np.int64) * (int(faces.max()) + 1) + np.roll(faces, -1, axis=1)).reshape(-1))
+    return not (directed[1:] == directed[:-1]).any()  # a sort: np.unique's hash table is slow on millions
 
 
 def _merge_close(vertices, faces, corner_uv, colors, radius):
@@ -530,7 +530,8 @@ def canonical_model(model: ObjectModel, cfg: TopologyConfig) -> CanonicalModel:
         edges, face_edge = _unique_edges(faces)
         if len(vertices) + len(edges) > cfg.max_vertices:
             raise ValueError(f"{model.name}: Loop subdivision to {len(vertices) + len(edges)} vertices exceeds "
-                             f"topology.max_vertices={cfg.max_vertices}")
+                             f"topology.max_vertices={cfg.max_vertices}; a dense scan needs no Loop step "
+                             f"(deform.topology.loop=false)")
         positions = _loop_positions(vertices, faces, edges, face_edge)
         _, faces, corner_uv, colors, _ = _split_edges(vertices, faces, corner_uv, colors, edges, face_edge,
                                                       np.ones(len(edges), dtype=bool))

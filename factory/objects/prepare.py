@@ -5,7 +5,8 @@ import logging
 from dataclasses import dataclass, field
 
 import numpy as np
-import trimesh
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import breadth_first_order, connected_components
 
 from factory.objects.model import ObjectModel
 
@@ -94,9 +95,96 @@ def validate_arrays(vertices: np.ndarray, faces: np.ndarray, source: str) -> tup
     return vertices, faces
 
 
-def _corner_permutation(old: np.ndarray, new: np.ndarray) -> np.ndarray:
-    """(F, 3) index k per new corner j such that ``new[f, j] == old[f, k]``."""
-    return np.argmax(new[:, :, None] == old[:, None, :], axis=2)
+def _first_of_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Group equal rows of ``rows`` (N, k): (first index of each group, ascending (G,), and the
+    group of every row (N,)), groups numbered in order of first appearance. A lexicographic sort,
+    not ``np.unique(axis=0)``: the same groups in a fraction of the time and memory."""
+    order = np.lexsort(rows.T[::-1])
+    sorted_rows = rows[order]
+    starts = np.r_[True, (sorted_rows[1:] != sorted_rows[:-1]).any(axis=1)]
+    del sorted_rows
+    group_sorted = np.cumsum(starts) - 1
+    first = order[starts]
+    rank = np.empty(len(first), dtype=np.int64)
+    rank[np.argsort(first)] = np.arange(len(first))
+    label = np.empty(len(rows), dtype=np.int64)
+    label[order] = rank[group_sorted]
+    return np.sort(first), label
+
+
+@dataclass
+class _Edges:
+    """The undirected edges of a triangle mesh: ``edge`` (3F,) id of face ``f``'s edge from corner
+    j to j+1 at ``3f + j``, ``count`` (E,) faces per edge, and for the edges with exactly two
+    faces their ``pair`` (M, 2) face indices and ``same`` (M,) whether both run the edge the same
+    way (an inconsistent winding)."""
+
+    edge: np.ndarray
+    count: np.ndarray
+    pair: np.ndarray
+    same: np.ndarray
+
+    @classmethod
+    def of(cls, faces: np.ndarray) -> "_Edges":
+        start, end = faces.reshape(-1), np.roll(faces, -1, axis=1).reshape(-1)
+        key = np.minimum(start, end) * (int(faces.max()) + 1) + np.maximum(start, end)
+        order = np.argsort(key, kind="stable")
+        boundary = np.r_[True, key[order][1:] != key[order][:-1]]
+        edge = np.empty(len(key), dtype=np.int64)
+        edge[order] = np.cumsum(boundary) - 1
+        count = np.diff(np.r_[np.flatnonzero(boundary), len(key)])
+        manifold = np.flatnonzero(boundary)[count == 2]
+        corner = np.stack([order[manifold], order[manifold + 1]], axis=1)  # (M, 2) flat corner-edge slots
+        return cls(edge, count, corner // 3, start[corner[:, 0]] == start[corner[:, 1]])
+
+    def components(self, n_faces: int) -> np.ndarray:
+        """(F,) component label per face, faces joined across edges with exactly two faces,
+        labels in order of each component's first face."""
+        graph = coo_matrix((np.ones(len(self.pair)), (self.pair[:, 0], self.pair[:, 1])), shape=(n_faces, n_faces))
+        return connected_components(graph, directed=False)[1]
+
+
+def _winding_flips(faces: np.ndarray, edges: _Edges, labels: np.ndarray) -> np.ndarray:
+    """(F,) bool: faces to reverse so that neighbours across two-face edges agree, each
+    component keeping the orientation of its first face (a breadth-first spanning forest; a
+    non-orientable patch keeps some disagreement)."""
+    n = len(faces)
+    if not edges.same.any():
+        return np.zeros(n, dtype=bool)
+    roots = np.unique(labels, return_index=True)[1]
+    tree_a = np.r_[edges.pair[:, 0], np.full(len(roots), n)]
+    tree_b = np.r_[edges.pair[:, 1], roots]
+    graph = coo_matrix((np.ones(len(tree_a)), (tree_a, tree_b)), shape=(n + 1, n + 1)).tocsr()
+    _, predecessor = breadth_first_order(graph, n, directed=False, return_predecessors=True)
+    parent = predecessor[:n]
+    lookup = np.minimum(edges.pair[:, 0], edges.pair[:, 1]) * (n + 1) + np.maximum(edges.pair[:, 0], edges.pair[:, 1])
+    order = np.argsort(lookup)
+    child = np.flatnonzero(parent != n)
+    key = np.minimum(child, parent[child]) * (n + 1) + np.maximum(child, parent[child])
+    parity = np.zeros(n + 1, dtype=bool)
+    parity[child] = edges.same[order[np.searchsorted(lookup[order], key)]]
+    ancestor = np.r_[np.where(parent < 0, n, parent), n]
+    while (ancestor[:n] != n).any():  # pointer jumping: parity to the root in O(log depth) passes
+        parity, ancestor = parity ^ parity[ancestor], ancestor[ancestor]
+    return parity[:n]
+
+
+def _inverted_bodies(vertices: np.ndarray, faces: np.ndarray, edges: _Edges, labels: np.ndarray) -> np.ndarray:
+    """(F,) bool: faces of closed, consistently wound components (4 faces or more, every edge of
+    the component used twice within it, opposite ways) whose enclosed volume is negative."""
+    n_comp = int(labels.max()) + 1
+    size = np.bincount(labels, minlength=n_comp)
+    face_of_slot = np.repeat(np.arange(len(faces)), 3)
+    within = labels[face_of_slot] * len(edges.count) + edges.edge
+    key, slot_count = np.unique(within, return_counts=True)
+    open_comp = np.zeros(n_comp, dtype=bool)
+    open_comp[key[slot_count != 2] // len(edges.count)] = True
+    open_comp[labels[edges.pair[edges.same, 0]]] = True
+    tri = vertices[faces]
+    six_volume = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
+    volume = np.bincount(labels, weights=six_volume, minlength=n_comp)
+    inverted = (size >= 4) & ~open_comp & (volume < 0.0)
+    return inverted[labels]
 
 
 def prepare_mesh(
@@ -132,17 +220,13 @@ def prepare_mesh(
 
     # Merge vertices at the same position (to a tolerance relative to the object size).
     digits = max(0, int(np.ceil(-np.log10(extent * 1e-7))))
-    rounded = np.round(vertices, digits)
-    _, first, inverse = np.unique(rounded, axis=0, return_index=True, return_inverse=True)
-    inverse = inverse.reshape(-1)
+    first, label = _first_of_rows(np.round(vertices, digits))  # keeps the first-seen order of vertices
     report.merged_vertices = len(vertices) - len(first)
-    order = np.argsort(first)  # keep the first-seen order of vertices
-    rank = np.empty_like(order)
-    rank[order] = np.arange(len(order))
-    vertices = vertices[first[order]]
+    vertices = vertices[first]
     if vertex_colors is not None:
-        vertex_colors = vertex_colors[first[order]]
-    faces = rank[inverse[faces]]
+        vertex_colors = vertex_colors[first]
+    faces = label[faces]
+    del label
 
     degenerate = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 0] == faces[:, 2])
     tri = vertices[faces]
@@ -150,40 +234,36 @@ def prepare_mesh(
     degenerate |= area2 <= (extent * 1e-9) ** 2
     report.degenerate_faces = int(degenerate.sum())
     keep = ~degenerate
-    _, unique_index = np.unique(np.sort(faces[keep], axis=1), axis=0, return_index=True)
-    unique_mask = np.zeros(int(keep.sum()), dtype=bool)
-    unique_mask[unique_index] = True
-    report.duplicate_faces = int((~unique_mask).sum())
-    keep_index = np.flatnonzero(keep)[np.sort(unique_index)]
+    unique_index = _first_of_rows(np.sort(faces[keep], axis=1))[0]
+    report.duplicate_faces = int(keep.sum()) - len(unique_index)
+    keep_index = np.flatnonzero(keep)[unique_index]
     faces = faces[keep_index]
     if corner_uv is not None:
         corner_uv = corner_uv[keep_index]
     if len(faces) == 0:
         raise MeshError(source, "no faces left after removing degenerate and duplicate faces")
 
-    mesh = trimesh.Trimesh(vertices, faces, process=False)
-    components = trimesh.graph.connected_components(mesh.face_adjacency, nodes=np.arange(len(faces)), min_len=1)
-    report.components = len(components)
-    if options.keep_largest_component and len(components) > 1:
-        largest = max(components, key=len)
-        report.dropped_components = len(components) - 1
-        keep_faces = np.sort(largest)
+    edges = _Edges.of(faces)
+    labels = edges.components(len(faces))
+    report.components = int(labels.max()) + 1
+    if options.keep_largest_component and report.components > 1:
+        report.dropped_components = report.components - 1
+        keep_faces = np.flatnonzero(labels == np.argmax(np.bincount(labels)))
         faces = faces[keep_faces]
         if corner_uv is not None:
             corner_uv = corner_uv[keep_faces]
-        mesh = trimesh.Trimesh(vertices, faces, process=False)
+        edges = _Edges.of(faces)
+        labels = np.zeros(len(faces), dtype=np.int64)
 
-    before = mesh.faces.copy()
-    trimesh.repair.fix_normals(mesh, multibody=True)
-    after = np.asarray(mesh.faces)
-    if after.shape != before.shape or not np.array_equal(np.sort(after, 1), np.sort(before, 1)):
-        raise MeshError(source, "internal: normal repair reordered faces")
-    perm = _corner_permutation(before, after)
-    changed = (perm != np.arange(3)).any(axis=1)
-    report.reoriented_faces = int(changed.sum())
-    faces = after.astype(np.int64)
-    if corner_uv is not None and changed.any():
-        corner_uv = np.take_along_axis(corner_uv, perm[:, :, None], axis=1)
+    flipped = _winding_flips(faces, edges, labels)
+    edges.same ^= flipped[edges.pair[:, 0]] ^ flipped[edges.pair[:, 1]]
+    faces[flipped] = faces[flipped, ::-1]
+    inverted = _inverted_bodies(vertices, faces, edges, labels)
+    faces[inverted] = faces[inverted, ::-1]
+    reversed_faces = flipped ^ inverted
+    report.reoriented_faces = int(reversed_faces.sum())
+    if corner_uv is not None:
+        corner_uv[reversed_faces] = corner_uv[reversed_faces, ::-1]
 
     used = np.zeros(len(vertices), dtype=bool)
     used[faces.ravel()] = True
@@ -195,10 +275,8 @@ def prepare_mesh(
             vertex_colors = vertex_colors[used]
         faces = remap[faces]
 
-    edges = np.sort(trimesh.Trimesh(vertices, faces, process=False).edges, axis=1)
-    _, counts = np.unique(edges, axis=0, return_counts=True)
-    report.boundary_edges = int((counts == 1).sum())
-    report.nonmanifold_edges = int((counts > 2).sum())
+    report.boundary_edges = int((edges.count == 1).sum())
+    report.nonmanifold_edges = int((edges.count > 2).sum())
     report.watertight = report.boundary_edges == 0 and report.nonmanifold_edges == 0
     if options.recenter:
         report.center_offset = (vertices.min(0) + vertices.max(0)) / 2.0

@@ -126,3 +126,16 @@ def test_largest_component_keep():
     v, f, _, _, report = prepare_mesh(both.vertices, both.faces, source="two", options=PrepareOptions(units="m", keep_largest_component=True))
     assert report.components == 2 and report.dropped_components == 1
     assert len(f) == len(a.faces) and len(v) == len(a.vertices)
+
+
+def test_open_mesh_with_random_windings_is_made_consistent_from_its_first_face():
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.05)
+    faces = sphere.faces[sphere.triangles_center[:, 2] > 0.01].copy()  # an open cap: no inside to point away from
+    flip = np.random.default_rng(3).random(len(faces)) < 0.5
+    flip[0] = False
+    faces[flip] = faces[flip, ::-1]
+    v, f, _, _, report = prepare_mesh(sphere.vertices, faces, source="cap", options=PrepareOptions(units="m"))
+    mesh = trimesh.Trimesh(v, f, process=False)
+    assert mesh.is_winding_consistent and report.boundary_edges > 0
+    assert report.reoriented_faces == int(flip.sum())
+    assert (mesh.face_normals[:, 2] > 0).all()  # face 0 pointed up, so does every other face
