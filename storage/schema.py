@@ -117,7 +117,21 @@ class PngCodec(_ImageCodec, codec_name="imagecodecs_png"):
     """imagecodecs' PNG (libpng), lossless."""
 
 
-for _codec in (JpegCodec, PngCodec):
+class JpegxlCodec(_ImageCodec, codec_name="imagecodecs_jpegxl"):
+    """imagecodecs' JPEG XL (libjxl), used lossless: the 16-bit ground-truth images (depth, xyz, normal)."""
+
+
+# JPEG XL lossless at effort 1 on recipe frames (640 x 480, 2 ms CPU a frame each): xyz 0.42 MB
+# (Blosc/lz4 0.71), normal 0.45 (0.64), depth 0.14 (0.28); one thread, a worker has one core.
+GT_IMAGE_CODEC = {"lossless": True, "effort": 1, "numthreads": 1}
+
+
+def gt_image_serializer() -> JpegxlCodec:
+    """The zarr serializer of the 16-bit ground-truth images (lossless: decoded arrays are exact)."""
+    return JpegxlCodec(**GT_IMAGE_CODEC)
+
+
+for _codec in (JpegCodec, PngCodec, JpegxlCodec):
     numcodecs.register_codec(getattr(imagecodecs.numcodecs, _codec.__name__[:-5]))
     zarr.registry.register_codec(_codec.codec_name, _codec)
 
@@ -210,6 +224,8 @@ class Channel:
     check : the check ``storage.bop`` runs on its files (a key of its checks; "" = none).
     resolution : the largest difference between the decoded and the frame's value that the store's
         encoding allows, in the field's unit (0: exact).
+    codec : how its chunks are encoded at rest: ``blosc`` (``compressor()``), ``gt_image`` (lossless
+        JPEG XL, ``gt_image_serializer()``) or ``rgb`` (as ``storage.rgb`` says, ``rgb_serializer()``).
     to_store(value, FrameContext) / from_store(stored, FrameContext) : the frame's value -> the
         stored array, and back (None: stored as is).
     to_bop(stored, GtContext) / from_bop(coded, GtContext) : for ``coded`` files, the stored values
@@ -228,6 +244,7 @@ class Channel:
     to_bop: Optional[Callable] = None
     from_bop: Optional[Callable] = None
     resolution: float = 0.0
+    codec: str = "blosc"
 
 
 def depth_to_stored(depth_m: np.ndarray, source: str) -> np.ndarray:
@@ -283,25 +300,35 @@ def instance_normalisation(context: FrameContext) -> tuple[np.ndarray, np.ndarra
     return lo, size, has
 
 
+def _owned_normalisation(context: FrameContext) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(owner (H, W) bool: pixels of a target with a normalisation, its min (N, 3), size (N, 3) mm per owned pixel)."""
+    lo, size, has = instance_normalisation(context)
+    instance = context.instance
+    owner = has[np.minimum(instance, len(has) - 1)] & (instance < len(has))
+    index = instance[owner]
+    return owner, lo[index], size[index]
+
+
 def xyz_to_store(xyz_m: np.ndarray, context: FrameContext) -> np.ndarray:
     """A frame's (H, W, 3) float xyz map -> the export's 16-bit values (``encode_xyz``) at every pixel
     of a target, by its object's normalisation; refuses coordinates the format cannot hold."""
-    lo, size, has = instance_normalisation(context)
-    index = np.minimum(context.instance, len(has) - 1)
-    owner = has[index] & (context.instance < len(has))
+    owner, lo, size = _owned_normalisation(context)
     stray = xyz_m.any(axis=-1) & ~owner
     if stray.any():
         ids = sorted({int(i) for i in np.unique(context.instance[stray])})
         raise ValueError(f"{context.where}: xyz values at {int(stray.sum())} pixels of instances {ids} that have no "
                          f"xyz normalisation (only targets of the objects store have one)")
-    return encode_xyz(xyz_m, owner, lo[index], size[index])
+    out = np.zeros(xyz_m.shape, np.uint16)
+    out[owner] = encode_xyz(xyz_m[owner], np.ones(len(lo), bool), lo, size)
+    return out
 
 
 def xyz_from_store(coded: np.ndarray, context: FrameContext) -> np.ndarray:
     """Inverse of ``xyz_to_store``: (H, W, 3) float32 metres, 0 off targets."""
-    lo, size, has = instance_normalisation(context)
-    index = np.minimum(context.instance, len(has) - 1)
-    return decode_xyz(coded, lo[index], size[index])[0]
+    owner, lo, size = _owned_normalisation(context)
+    out = np.zeros(coded.shape, np.float32)
+    out[owner] = decode_xyz(coded[owner], lo, size)[0]
+    return out
 
 
 NORMAL_LEVELS = 65534  # coded value = 1 + round(NORMAL_LEVELS * (n + 1) / 2), 0 = no value
@@ -329,19 +356,20 @@ def owned(stored: np.ndarray, gt: GtContext) -> np.ndarray:
 
 FRAME_CHANNELS = (
     Channel("rgb", "rgb", ArraySpec("uint8", ("H", "W", 3), "sRGB 0..255", True),
-            BopFiles("rgb", "image", "rgb", 3), check="image"),
+            BopFiles("rgb", "image", "rgb", 3), check="image", codec="rgb"),
     Channel("depth", "depth", ArraySpec("uint16", ("H", "W"), "z-depth in 0.1 mm (x DEPTH_SCALE_MM = mm), 0 = no surface",
                                         True),
             BopFiles("depth", "image", "depth"), check="depth",
             to_store=lambda depth, context: depth_to_stored(depth, context.where),
-            from_store=lambda stored, context: depth_from_stored(stored), resolution=0.5 * DEPTH_SCALE_MM / 1000.0),
+            from_store=lambda stored, context: depth_from_stored(stored), resolution=0.5 * DEPTH_SCALE_MM / 1000.0,
+            codec="gt_image"),
     Channel("instance", "instance", ArraySpec("uint16", ("H", "W"), "0 = background, k = instance k of the scene", True)),
     Channel("xyz", "xyz", ArraySpec("uint16", ("H", "W", 3), "canonical-model coordinates of the surface seen, "
                                     "coded as xyz/ files (encode_xyz, the object's normalisation); 0 off targets", True),
             BopFiles("xyz", "gt", "coded", 3), check="xyz", to_store=xyz_to_store, from_store=xyz_from_store,
             to_bop=lambda stored, gt: owned(stored, gt),
             from_bop=lambda coded, gt: None if gt.norm_min is None else decode_xyz(coded, gt.norm_min, gt.norm_size),
-            resolution=XYZ_RESOLUTION_M),
+            resolution=XYZ_RESOLUTION_M, codec="gt_image"),
     Channel("amodal_bits", "amodal_bits", ArraySpec("uint64", ("H", "W"),
                                                     "bit k-1: instance k's full silhouette (cropped to the image)", True),
             BopFiles("mask", "gt", "mask"), check="mask"),
@@ -353,14 +381,13 @@ FRAME_CHANNELS = (
             BopFiles("normal", "gt", "coded", 3), check="normal",
             to_store=lambda normal, context: encode_normal(normal),
             from_store=lambda coded, context: decode_normal(coded)[0], to_bop=lambda stored, gt: owned(stored, gt),
-            from_bop=lambda coded, gt: decode_normal(coded), resolution=1.0 / NORMAL_LEVELS),
+            from_bop=lambda coded, gt: decode_normal(coded), resolution=1.0 / NORMAL_LEVELS, codec="gt_image"),
     Channel("K", "K", ArraySpec("float64", (3, 3), "camera matrix, pixels", False)),
     Channel("T_w2c", "T_w2c", ArraySpec("float64", (4, 4), "world -> camera (OpenCV axes), metres", False)),
     Channel("scene_index", None, ArraySpec("int32", (), "scene of the shard this frame belongs to", False)),
     Channel("view_index", None, ArraySpec("int32", (), "view within its scene", False)),
 )
 CHANNELS = {channel.name: channel for channel in FRAME_CHANNELS}
-RGB_CHANNEL = "rgb"  # the channel ``storage.rgb`` encodes
 FRAME_ARRAYS = {channel.name: channel.spec for channel in FRAME_CHANNELS}
 IMAGE_CHANNELS = tuple(c for c in FRAME_CHANNELS if c.spec.per_frame_chunk)
 BOP_CHANNELS = tuple(c for c in FRAME_CHANNELS if c.bop is not None)

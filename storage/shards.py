@@ -95,14 +95,15 @@ class ShardWriter:
         self.lossy = set()  # arrays whose decoded bytes differ from those written: hashed as read back
         for channel in schema.IMAGE_CHANNELS:
             shape = channel.spec.frame_shape(height, width)
-            serializer = schema.rgb_serializer(rgb, jpeg_quality) if channel.name == schema.RGB_CHANNEL else None
+            serializer = schema.rgb_serializer(rgb, jpeg_quality) if channel.codec == "rgb" else \
+                schema.gt_image_serializer() if channel.codec == "gt_image" else None
             codecs = {"compressors": schema.compressor(codec, clevel)} if serializer is None else \
                 {"serializer": serializer, "compressors": None}
             self.images[channel.name] = self.group.create_array(
                 channel.name, shape=(n_frames, *shape), chunks=(1, *shape), dtype=channel.spec.dtype,
                 fill_value=0, config=schema.WRITE_CONFIG, attributes={"unit": channel.spec.unit}, **codecs)
             self.hashers[channel.name] = Checksum()
-            if channel.name == schema.RGB_CHANNEL and rgb == "jpeg":
+            if channel.codec == "rgb" and rgb == "jpeg":
                 self.lossy.add(channel.name)
         self.small: dict[str, list] = {c.name: [] for c in schema.FRAME_CHANNELS if not c.spec.per_frame_chunk}
         self.rows: dict[str, list] = {name: [] for name in schema.INSTANCE_ARRAYS}
@@ -304,8 +305,9 @@ class RunFrames:
         self.url = url
         store = RunStore(url)
         self.location = store.location
-        self.shard_ids = store.committed_shards()
-        counts = [int(store.shard_state(s).record["n_frames"]) for s in self.shard_ids]
+        committed = [s for s in store.shard_states() if s.state == "committed"]
+        self.shard_ids = [s.shard_id for s in committed]
+        counts = [int(s.record["n_frames"]) for s in committed]
         self._offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
         self._readers: dict[int, ShardReader] = {}
         self._pid = None

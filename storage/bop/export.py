@@ -138,7 +138,7 @@ def export_shard(root: Path, reader, config: BopExportConfig, *, dataset_name: s
     scene_camera, scene_gt, scene_gt_info = {}, {}, {}
     coco_images, coco_annotations, used = [], [], set()
     n_gt = 0
-    copied = (schema.RGB_CHANNEL,) if copies_rgb(reader, config) else ()
+    copied = tuple(c.name for c in channels if c.codec == "rgb") if copies_rgb(reader, config) else ()
     for im_id, stored in enumerate(reader.stored_frames(skip=copied)):
         height, width = stored["instance"].shape
         for channel in per_image:

@@ -35,7 +35,7 @@ def exported(run, tmp_path_factory):
 def close(channel, back, value, reader):
     """Decoded ``back`` equals the frame's ``value`` up to the channel's stored resolution (rgb stored
     as JPEG: the JPEG of the export's quality decoded)."""
-    if channel.name == schema.RGB_CHANNEL and reader.rgb == "jpeg":
+    if channel.codec == "rgb" and reader.rgb == "jpeg":
         value = decode_image(encode_image(value, ".jpg", jpeg_quality=reader.jpeg_quality), "rgb")
     if channel.resolution:
         return back.shape == value.shape and np.abs(back - value).max() <= channel.resolution * (1 + 1e-3) + 1e-7

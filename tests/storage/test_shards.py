@@ -131,7 +131,7 @@ def test_codec_changes_bytes_at_rest_but_not_checksums(tmp_path):
         for i, frame in enumerate(frames):
             writer.add(frame, scene_index=0, view_index=i)
         records[codec] = writer.commit(seed=0)
-        blosc = zarr.open_group(str(tmp_path / codec / schema.shard_group(0)), mode="r")["depth"].metadata.codecs[-1]
+        blosc = zarr.open_group(str(tmp_path / codec / schema.shard_group(0)), mode="r")["instance"].metadata.codecs[-1]
         assert blosc.cname.value == codec
         assert ShardReader(location, 0).checksums() == records[codec]["checksums"]
     assert records["lz4"]["checksums"] == records["zstd"]["checksums"]
