@@ -21,6 +21,8 @@ from factory.objects.prepare import MeshError, MeshReport, PrepareOptions, model
 log = logging.getLogger(__name__)
 
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".glb", ".gltf", ".off")
+MAX_FACES = 3_000_000  # a larger mesh is refused before it is read: preparing 2 M faces peaks at about 1.3 GB
+_READ_BLOCK = 1 << 24
 
 
 @dataclass
@@ -50,6 +52,42 @@ def _check_referenced_files(path: Path) -> None:
         for tex_name in re.findall(r"^comment\s+TextureFile\s+(.+?)\s*$", header, flags=re.M):
             if not (path.parent / tex_name).is_file():
                 raise MeshError(str(path), f"texture '{tex_name}' named in the PLY header does not exist ({path.parent / tex_name})")
+
+
+def declared_faces(path: Path) -> int | None:
+    """The face count a mesh file announces, read without loading it: the PLY or OFF header,
+    a binary STL's triangle count (checked against the file size), the ``f`` lines of an OBJ;
+    None where the format has no cheap count (glTF, ASCII STL)."""
+    suffix = path.suffix.lower()
+    with path.open("rb") as fh:
+        head = fh.read(4096)
+        if suffix == ".ply":
+            found = re.search(rb"^element\s+face\s+(\d+)", head, flags=re.M)
+            return int(found.group(1)) if found else None
+        if suffix == ".off":
+            found = re.search(rb"^\s*OFF\s+(\d+)\s+(\d+)", head)
+            return int(found.group(2)) if found else None
+        if suffix == ".stl" and not head.lstrip().startswith(b"solid"):
+            count = int(np.frombuffer(head[80:84], "<u4")[0]) if len(head) >= 84 else 0
+            size = path.stat().st_size
+            if size != 84 + 50 * count:
+                raise MeshError(str(path), f"not a binary STL: its header announces {count} triangles "
+                                           f"({84 + 50 * count} bytes) but the file has {size} bytes")
+            return count
+        if suffix == ".obj":
+            fh.seek(0)
+            count, previous = int(head.startswith(b"f ")), b""
+            while block := fh.read(_READ_BLOCK):
+                count += (previous[-1:] + block).count(b"\nf ")
+                previous = block
+            return count
+    return None
+
+
+def _check_size(source: str, faces: int | None) -> None:
+    if faces is not None and faces > MAX_FACES:
+        raise MeshError(source, f"{faces} faces, more than the {MAX_FACES} a worker prepares within its memory "
+                                f"bound; decimate the mesh first")
 
 
 def _visuals(mesh: trimesh.Trimesh) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
@@ -82,12 +120,16 @@ def load_mesh_file(path: str | Path, *, obj_id: int, name: str | None = None,
     if path.suffix.lower() not in MESH_SUFFIXES:
         raise MeshError(source, f"unsupported mesh format '{path.suffix}' (use one of {list(MESH_SUFFIXES)})")
     _check_referenced_files(path)
+    _check_size(source, declared_faces(path))
     try:
         loaded = trimesh.load(str(path), force="mesh", process=False, maintain_order=True)
+    except MemoryError as exc:
+        raise MeshError(source, "the mesh does not fit in memory (its header may announce more than the file holds)") from exc
     except Exception as exc:  # trimesh raises many types for a broken file
         raise MeshError(source, f"unreadable mesh file ({type(exc).__name__}: {exc})") from exc
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise MeshError(source, "mesh has no faces (a point cloud cannot be an object model)")
+    _check_size(source, len(loaded.faces))
     corner_uv, texture, colors = _visuals(loaded)
     return model_from_mesh(
         np.asarray(loaded.vertices, np.float64) * scale, np.asarray(loaded.faces),

@@ -99,6 +99,8 @@ def _first_of_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Group equal rows of ``rows`` (N, k): (first index of each group, ascending (G,), and the
     group of every row (N,)), groups numbered in order of first appearance. A lexicographic sort,
     not ``np.unique(axis=0)``: the same groups in a fraction of the time and memory."""
+    if len(rows) == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     order = np.lexsort(rows.T[::-1])
     sorted_rows = rows[order]
     starts = np.r_[True, (sorted_rows[1:] != sorted_rows[:-1]).any(axis=1)]

@@ -1,11 +1,15 @@
 import json
+from pathlib import Path
 
 import numpy as np
+import pytest
 import trimesh
 
-from factory.objects.loaders import load_bop_models, load_glob, load_mesh_file
-from factory.objects.prepare import PrepareOptions
+import factory.objects.loaders as loaders
+from factory.objects.loaders import declared_faces, load_bop_models, load_glob, load_mesh_file
+from factory.objects.prepare import MeshError, PrepareOptions
 from storage.meshes import write_model_ply
+from tests.factory.objects.corpus import write_corpus
 
 
 def test_ply_round_trip_keeps_geometry_and_uvs(tmp_path, household):
@@ -85,3 +89,26 @@ def test_recentring_moves_symmetries_with_the_frame(tmp_path):
     sym = model.symmetries_discrete[0]
     moved = model.vertices @ sym[:3, :3].T + sym[:3, 3]
     assert np.allclose(np.sort(moved, 0), np.sort(model.vertices, 0), atol=1e-9)
+
+
+def test_a_folder_of_broken_files_is_rejected_file_by_file(tmp_path, rng):
+    reasons = write_corpus(tmp_path, rng)
+    loaded = load_glob(str(tmp_path / "*"))
+    assert sorted(m.name for m in loaded.models) == ["good", "soup"]
+    assert "holes" in " ".join(loaded.reports[next(m.obj_id for m in loaded.models if m.name == "soup")].issues())
+    rejected = {Path(path).name: reason for path, reason in loaded.rejected}
+    assert len(loaded.rejected) == len(rejected) == len(reasons)
+    for name, fragment in reasons.items():
+        assert fragment in rejected[name], (name, rejected[name])
+
+
+def test_face_counts_are_read_from_headers_and_large_meshes_refused_before_loading(tmp_path, monkeypatch):
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=0.05)
+    for suffix in ("ply", "obj", "stl", "off"):
+        sphere.export(tmp_path / f"ball.{suffix}")
+        assert declared_faces(tmp_path / f"ball.{suffix}") == len(sphere.faces), suffix
+    monkeypatch.setattr(loaders, "MAX_FACES", len(sphere.faces) - 1)
+    monkeypatch.setattr(trimesh, "load", lambda *a, **k: pytest.fail("a refused mesh was read"))
+    for suffix in ("ply", "obj", "stl", "off"):
+        with pytest.raises(MeshError, match="decimate"):
+            load_mesh_file(tmp_path / f"ball.{suffix}", obj_id=1)
