@@ -229,8 +229,6 @@ def shard_task(settings: Settings, shard_id: int, lock: dict | None = None) -> d
     try:
         if shard_id in settings.fail_shards:
             raise InjectedFailure(f"shard {shard_id} failed on purpose (debug.fail_shards)")
-        if shard_id in settings.crash_shards:
-            os._exit(77)
         attempt = f"{lock['epoch'] if lock else 0:08d}-{uuid.uuid4().hex[:12]}"
         targets, distractors, cache = _scene_inputs(settings)
         camera = settings.camera
@@ -246,6 +244,8 @@ def shard_task(settings: Settings, shard_id: int, lock: dict | None = None) -> d
                                                           rng=rng, shape_cache=cache, timings=timings)):
                 writer.add(frame, scene_index=scene_index, view_index=view_index)
         timings["total"] = time.perf_counter() - start
+        if shard_id in settings.crash_shards:  # the worker dies with its attempt written, uncommitted
+            os._exit(77)
         if lock is not None and not store.holds_lock(lock):
             return {"shard_id": shard_id, "status": "abandoned",
                     "error": "left uncommitted: its driver no longer holds the run (the next driver redoes it)"}
@@ -308,12 +308,14 @@ def generate(settings: Settings, cluster: ClusterConfig) -> dict:
             _require_all(workers.map(variant_chunk_task, todo, key=lambda a: f"{a[1]}/{a[2]}", desc="variants",
                                      unit="variant chunk", heartbeat=heartbeat), "variant chunk")
             _report_failed_variants(store.location, [m.obj_id for m in loaded.models])
+            orphaned = store.in_flight_at_index()
             ledger = ShardLedger(store, store.shard_states())
             ledger.write_index()
             outcome = workers.map(shard_task, ledger.tasks(settings_ref, lock), total=len(ledger.todo),
                                   key=lambda a: a[1], desc="shards", unit="shard", on_result=ledger.land,
                                   heartbeat=heartbeat)
             ledger.write_index()
+            store.prune_attempts([*orphaned, *outcome.failed])
     finally:
         store.release_lock(lock)
     states = store.shard_states()

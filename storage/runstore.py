@@ -11,6 +11,7 @@ import hashlib
 import itertools
 import json
 import os
+import posixpath
 import socket
 import time
 from collections.abc import Iterable
@@ -276,6 +277,30 @@ class RunStore:
         self.location.write_json(schema.SHARD_INDEX, {"n_shards": n_shards, "unsettled_from": unsettled_from,
                                                       "in_flight": sorted(in_flight), "committed": committed,
                                                       "failed": failed})
+
+    def in_flight_at_index(self) -> list[int]:
+        """The shards in flight when the last driver last wrote its index: where a killed driver's
+        orphans may have left attempts."""
+        try:
+            return list(self.location.read_json(schema.SHARD_INDEX)["in_flight"])
+        except FileNotFoundError:
+            return []
+
+    def prune_attempts(self, shard_ids: Iterable[int]) -> int:
+        """Remove the attempts of ``shard_ids`` that did not become their shard (failed, crashed,
+        or orphaned by a killed driver); the number removed. For the driver holding the lock, at
+        the end of its run. An orphan still writing on another node may leave chunks after this;
+        they are never read (only a commit record makes an attempt the shard)."""
+        removed = 0
+        for shard_id in sorted(set(shard_ids)):
+            commit = schema.shard_commit(shard_id)
+            keep = self.location.read_json(commit).get("attempt", "") if self.location.exists(commit) else ""
+            folder, kept = posixpath.split(schema.shard_group(shard_id, keep))
+            for name in self.location.listdir(folder, prefix=f"{shard_id:06d}-"):
+                if name != kept:
+                    self.location.remove(f"{folder}/{name}")
+                    removed += 1
+        return removed
 
     def committed_shards(self) -> list[int]:
         return [s.shard_id for s in self.shard_states() if s.state == "committed"]

@@ -112,9 +112,11 @@ def test_worker_death_is_recorded_and_only_its_shard_is_retried(reference, tmp_p
     failure = json.loads((run_dir / schema.shard_failure(0)).read_text())
     assert "WorkerCrashedError" in failure["error"] and "shard 0: WorkerCrashedError" in result.stderr
     assert sorted(checksums(run_dir)) == [schema.shard_commit(1).split("/")[-1]]
+    assert not list((run_dir / "attempts").glob("000000-*"))  # the dead workers' attempts were pruned
     result = forge(run_dir, check=0)
     assert "(1 already were)" in result.stdout and not (run_dir / schema.shard_failure(0)).exists()
     assert checksums(run_dir) == checksums(ref_dir)
+    assert len(list((run_dir / "attempts").glob("000000-*"))) == 1
 
 
 def test_config_drift_is_refused_with_the_keys(reference):

@@ -12,6 +12,8 @@ import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
 
+from s3fs import S3FileSystem
+
 
 def free_port() -> int:
     with socket.socket() as sock:
@@ -54,9 +56,11 @@ def moto_server(bucket: str = "runs") -> Iterator[str]:
                     raise RuntimeError(f"moto_server did not come up on {endpoint}") from None
                 time.sleep(0.1)
         os.environ.update(S3_ENV, AWS_ENDPOINT_URL=endpoint)
+        S3FileSystem.clear_instance_cache()  # fsspec reuses instances, and an instance keeps its endpoint
         urllib.request.urlopen(urllib.request.Request(f"{endpoint}/{bucket}", method="PUT"), timeout=5).close()
         yield endpoint
     finally:
+        S3FileSystem.clear_instance_cache()
         for key, value in saved.items():
             if value is None:
                 os.environ.pop(key, None)
