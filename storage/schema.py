@@ -263,15 +263,18 @@ XYZ_LEVELS = 65534  # coded value = 1 + round(XYZ_LEVELS * normalised), 0 = no v
 XYZ_RESOLUTION_M = 0.5 * 0.5 / XYZ_LEVELS  # half a step for objects up to 0.5 m across (2.5e-6 m x size / 0.5 m)
 
 
+def xyz_scale(lo_mm: np.ndarray, size_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(scale, offset) of ``encode_xyz``: coded = rint(xyz_m * scale + offset), per bbox (..., 3)."""
+    scale = XYZ_LEVELS * 1000.0 / np.maximum(np.asarray(size_mm, np.float64), 1e-9)
+    return scale, 1.0 - np.asarray(lo_mm, np.float64) * scale / 1000.0
+
+
 def encode_xyz(xyz_m: np.ndarray, owner: np.ndarray, lo_mm: np.ndarray, size_mm: np.ndarray) -> np.ndarray:
     """(h, w, 3) uint16 xyz file values: canonical coordinates ``xyz_m`` (metres) normalised by the
-    base object's bbox (``lo_mm``, ``size_mm``: (3,), or (h, w, 3) per pixel) where ``owner``, else 0."""
-    scale = XYZ_LEVELS * 1000.0 / np.maximum(np.asarray(size_mm, np.float64), 1e-9)
-    offset = 1.0 - np.asarray(lo_mm, np.float64) * scale / 1000.0
+    base object's bbox (``lo_mm``, ``size_mm`` (3,)) where ``owner``, else 0."""
+    scale, offset = xyz_scale(lo_mm, size_mm)
     out = np.zeros(owner.shape + (3,), np.uint16)
-    values = xyz_m[owner].astype(np.float64) * np.broadcast_to(scale, xyz_m.shape)[owner] \
-        + np.broadcast_to(offset, xyz_m.shape)[owner]
-    out[owner] = np.clip(np.rint(values), 1, XYZ_LEVELS + 1)
+    out[owner] = np.clip(np.rint(xyz_m[owner].astype(np.float64) * scale + offset), 1, XYZ_LEVELS + 1)
     return out
 
 
@@ -300,34 +303,35 @@ def instance_normalisation(context: FrameContext) -> tuple[np.ndarray, np.ndarra
     return lo, size, has
 
 
-def _owned_normalisation(context: FrameContext) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(owner (H, W) bool: pixels of a target with a normalisation, its min (N, 3), size (N, 3) mm per owned pixel)."""
+def _owned(context: FrameContext) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(owner (H, W) bool: pixels of a target with a normalisation, their instance ids (N,), and
+    per instance id the normalisation's min and size (K, 3) mm)."""
     lo, size, has = instance_normalisation(context)
     instance = context.instance
     owner = has[np.minimum(instance, len(has) - 1)] & (instance < len(has))
-    index = instance[owner]
-    return owner, lo[index], size[index]
+    return owner, instance[owner], lo, size
 
 
 def xyz_to_store(xyz_m: np.ndarray, context: FrameContext) -> np.ndarray:
     """A frame's (H, W, 3) float xyz map -> the export's 16-bit values (``encode_xyz``) at every pixel
     of a target, by its object's normalisation; refuses coordinates the format cannot hold."""
-    owner, lo, size = _owned_normalisation(context)
-    stray = xyz_m.any(axis=-1) & ~owner
-    if stray.any():
+    owner, index, lo, size = _owned(context)
+    if xyz_m[~owner].any():
+        stray = xyz_m.any(axis=-1) & ~owner
         ids = sorted({int(i) for i in np.unique(context.instance[stray])})
         raise ValueError(f"{context.where}: xyz values at {int(stray.sum())} pixels of instances {ids} that have no "
                          f"xyz normalisation (only targets of the objects store have one)")
+    scale, offset = xyz_scale(lo, size)
     out = np.zeros(xyz_m.shape, np.uint16)
-    out[owner] = encode_xyz(xyz_m[owner], np.ones(len(lo), bool), lo, size)
+    out[owner] = np.clip(np.rint(xyz_m[owner].astype(np.float64) * scale[index] + offset[index]), 1, XYZ_LEVELS + 1)
     return out
 
 
 def xyz_from_store(coded: np.ndarray, context: FrameContext) -> np.ndarray:
     """Inverse of ``xyz_to_store``: (H, W, 3) float32 metres, 0 off targets."""
-    owner, lo, size = _owned_normalisation(context)
+    owner, index, lo, size = _owned(context)
     out = np.zeros(coded.shape, np.float32)
-    out[owner] = decode_xyz(coded[owner], lo, size)[0]
+    out[owner] = decode_xyz(coded[owner], lo[index], size[index])[0]
     return out
 
 
@@ -338,8 +342,9 @@ def encode_normal(normal: np.ndarray) -> np.ndarray:
     """(..., 3) float unit normals -> uint16 file values ``1 + round(65534 * (n + 1) / 2)`` per
     component (a step of 3.1e-5); an all-zero vector (no surface) -> 0."""
     has = normal.any(axis=-1)
-    coded = np.rint((np.clip(normal, -1.0, 1.0).astype(np.float64) + 1.0) * (NORMAL_LEVELS / 2.0)) + 1.0
-    return np.where(has[..., None], coded, 0).astype(np.uint16)
+    out = np.zeros(normal.shape, np.uint16)
+    out[has] = np.rint((np.clip(normal[has], -1.0, 1.0).astype(np.float64) + 1.0) * (NORMAL_LEVELS / 2.0)) + 1.0
+    return out
 
 
 def decode_normal(coded: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
