@@ -81,10 +81,18 @@ class TopologyReport:
     notes: tuple = ()
 
     def to_dict(self) -> dict:
+        """Plain JSON: ``notes`` a list, an infinite ``split_threshold`` (subdivision off) None."""
         data = dataclasses.asdict(self)
         data["notes"] = list(self.notes)
         data["split_threshold"] = None if math.isinf(self.split_threshold) else float(self.split_threshold)
         return data
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "TopologyReport":
+        """The report ``to_dict`` wrote."""
+        threshold = data["split_threshold"]
+        return cls(**{**data, "notes": tuple(data.get("notes", ())),
+                      "split_threshold": math.inf if threshold is None else float(threshold)})
 
 
 @dataclass(frozen=True, eq=False)

@@ -29,7 +29,7 @@ from factory.cameras import CameraConfig
 from factory.config import require, require_choice
 import numpy as np
 
-from factory.canonical import CanonicalModel, TopologyReport, canonical_model
+from factory.canonical import canonical_model
 from factory.deform import DeformConfig, make_variant
 from factory.objects.sets import ObjectsConfig, load_distractors, load_targets
 from factory.physics import ShapeCache
@@ -41,8 +41,7 @@ from jobs.fanout import Cluster, ClusterConfig
 from storage.location import Location
 from storage.objects_store import (StoredObject, object_done, stored_object_ids, variant_chunk_done,
                                    write_canonical, write_variant_chunk)
-from storage.schema import (CODECS, DEFAULT_JPEG_QUALITY, DEFAULT_RGB, RGB_ENCODINGS, object_commit,
-                            use_codec_threads)
+from storage.schema import CODECS, DEFAULT_JPEG_QUALITY, DEFAULT_RGB, RGB_ENCODINGS, use_codec_threads
 from storage.runstore import (RunConfigMismatch, RunLocked, RunStore, ShardState, digest, record_sweep,
                               sweep_point_name)
 from storage.shards import ShardWriter
@@ -166,11 +165,7 @@ def variant_chunk_task(settings: Settings, obj_id: int, chunk_index: int) -> dic
     location = Location(settings.run_dir)
     if variant_chunk_done(location, obj_id, chunk_index):
         return {"obj_id": obj_id, "chunk": chunk_index, "skipped": True}
-    stored = StoredObject(location, obj_id)
-    report = dict(location.read_json(object_commit(obj_id))["report"])
-    report["notes"] = tuple(report.get("notes", ()))
-    report["split_threshold"] = float("inf") if report["split_threshold"] is None else report["split_threshold"]
-    canonical = CanonicalModel(model=stored.model, xyz_color=np.array(stored.xyz_color), report=TopologyReport(**report))
+    canonical = StoredObject(location, obj_id).canonical()
     first = chunk_index * settings.run.variant_chunk
     indices = range(first, min(first + settings.run.variant_chunk, settings.run.n_variants))
     variants = [make_variant(canonical, settings.deform, run_seed=settings.seed, variant_index=i) for i in indices]

@@ -14,6 +14,7 @@ from functools import cached_property
 import numpy as np
 import zarr
 
+from factory.canonical import CanonicalModel, TopologyReport
 from factory.objects.model import ObjectModel
 from storage import schema
 from storage.location import Location
@@ -82,7 +83,8 @@ def object_done(location: Location, obj_id: int) -> bool:
 
 @dataclass
 class StoredObject:
-    """A committed object of a run: canonical model, Eq. 4.2 colours, variants on demand."""
+    """A committed object of a run: canonical model, Eq. 4.2 colours, variants on demand; reads
+    only committed parts (``FileNotFoundError`` otherwise)."""
 
     location: Location
     obj_id: int
@@ -110,6 +112,16 @@ class StoredObject:
     @cached_property
     def xyz_color(self) -> np.ndarray:
         return self.group["xyz_color"][...]
+
+    def canonical(self) -> CanonicalModel:
+        """The object's ``CanonicalModel`` as preparation made it (model, Eq. 4.2 colours, report),
+        ready for ``factory.deform.make_variant``."""
+        model = self.model  # first: an uncommitted object fails here, naming it
+        report = self.location.read_json(schema.object_commit(self.obj_id))["report"]
+        if not report:
+            raise ValueError(f"{self.location.url_of(schema.object_commit(self.obj_id))}: no canonical report "
+                             f"(written without one)")
+        return CanonicalModel(model=model, xyz_color=np.array(self.xyz_color), report=TopologyReport.from_dict(report))
 
     @property
     def n_variants(self) -> int:
