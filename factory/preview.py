@@ -80,8 +80,17 @@ def colorize_instances(instance: np.ndarray) -> np.ndarray:
     return instance_palette(int(instance.max()) if instance.size else 0)[instance]
 
 
-def colorize_xyz(xyz: np.ndarray, instance: np.ndarray, ranges: dict[int, tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
-    """Canonical coordinates as colours, normalised per instance by its model's bbox (Eq. 4.2)."""
+def colorize_xyz(xyz: np.ndarray, instance: np.ndarray,
+                 ranges: dict[int, tuple[np.ndarray, np.ndarray]] | None = None) -> np.ndarray:
+    """(H, W, 3) uint8: canonical coordinates ``xyz`` (H, W, 3) metres as colours (Eq. 4.2), black
+    outside the labelled pixels. Each label k of ``instance`` (H, W) int is normalised by
+    ``ranges[k] = (lo (3,), size (3,))``, its model's bbox, or without ``ranges`` by the bbox of
+    the coordinates under every label k > 0 (pass one label for one range over several objects)."""
+    if ranges is None:
+        ranges = {}
+        for k in np.unique(instance[instance > 0]):
+            values = xyz[instance == k]
+            ranges[int(k)] = (values.min(axis=0), np.ptp(values, axis=0))
     out = np.zeros((*xyz.shape[:2], 3), np.uint8)
     for k, (lo, size) in ranges.items():
         mask = instance == k

@@ -367,18 +367,15 @@ def write_contact_sheet(store: RunStore, states: list[ShardState], max_shards: i
     """``RUN/contact_sheet.png``: the first view of up to ``max_shards`` committed shards (rgb | instances | xyz)."""
     import cv2
 
-    from factory.preview import colorize_instances, contact_sheet
+    from factory.preview import colorize_instances, colorize_xyz, contact_sheet
     from storage.images import encode_image
     from storage.shards import ShardReader
 
     tiles, labels = [], []
     for shard_id in [s.shard_id for s in states if s.state == "committed"][:max_shards]:
         frame = ShardReader(store.location, shard_id).frame(0)
-        xyz = frame.xyz
-        valid = np.isin(frame.instance, [g.instance_id for g in frame.instances if g.is_target])
-        lo = xyz[valid].min(0) if valid.any() else np.zeros(3)
-        hi = xyz[valid].max(0) if valid.any() else np.ones(3)
-        xyz_img = np.where(valid[..., None], (xyz - lo) / np.maximum(hi - lo, 1e-9) * 255, 0).astype(np.uint8)
+        targets = np.isin(frame.instance, [g.instance_id for g in frame.instances if g.is_target])
+        xyz_img = colorize_xyz(frame.xyz, targets.astype(np.int64))  # one range over all targets
         height = 160
         width = int(round(height * frame.rgb.shape[1] / frame.rgb.shape[0]))
         for image, label in ((frame.rgb, f"shard {shard_id} rgb"), (colorize_instances(frame.instance), "instances"),
