@@ -27,7 +27,7 @@ import numpy as np
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig
 
-from factory.annotate import (AnnotateConfig, Body, FixtureSpec, accuracy, accuracy_plots, annotate, check_tag_sizes,
+from factory.annotate import (ON_PHASES, AnnotateConfig, Body, FixtureSpec, accuracy, accuracy_plots, annotate, check_tag_sizes,
                               check_tag_size_by_depth, depth_differences, render_gt, tag_depth_ratios)
 from factory.config import ConfigError
 from factory.fixtures.parts import mesh_sha256
@@ -127,6 +127,27 @@ def _bop_image_bytes(rec, index: int, image: np.ndarray, depth):
     return ext, rgb, encode_image(np.round(depth.astype(np.float64) * 1000.0 / cam.depth_scale).astype(np.uint16), ".png")
 
 
+def detect_recording(rec, tags: DetectConfig) -> tuple:
+    """(per frame the ``TagDetection`` list, {frame index: reason} of unreadable images). Images
+    are decoded one at a time and not kept: a recording may not fit in memory."""
+    detections, unreadable = [], {}
+    for i in range(len(rec.frames)):
+        try:
+            image = rec.image(i)
+        except ConfigError:  # intrinsics for another image size: the whole recording is wrong
+            raise
+        except (ValueError, FileNotFoundError) as exc:
+            unreadable[i] = f"unreadable image: {exc}"
+            detections.append([])
+            continue
+        detections.append(detect_tags(image, cfg=tags))
+    return detections, unreadable
+
+
+def _T_cam_base(rec, i: int) -> np.ndarray:
+    return np.eye(4) if rec.T_base_cam is None else np.linalg.inv(rec.T_base_cam[i])
+
+
 def run_annotation(cfg: AnnotateJob) -> dict:
     """The whole job on a typed config; returns the summary figures (and accuracy report)."""
     out = _out_dir(cfg.out_dir)
@@ -136,30 +157,15 @@ def run_annotation(cfg: AnnotateJob) -> dict:
     if not cfg.recording:
         raise ConfigError("recording", "must be set: the recording folder (rgb/, camera.json, ...)")
     rec = open_recording(cfg.recording)
-    n = len(rec.frames)
-    images, depths, detections, unreadable = [], [], [], {}
-    for i in range(n):
-        try:
-            image = rec.image(i)
-        except ConfigError:  # intrinsics for another image size: the whole recording is wrong
-            raise
-        except (ValueError, FileNotFoundError) as exc:
-            unreadable[i] = f"unreadable image: {exc}"
-            images.append(None)
-            depths.append(None)
-            detections.append([])
-            continue
-        images.append(image)
-        depths.append(rec.depth(i))
-        detections.append(detect_tags(image, cfg=cfg.tags))
-    usable = [i for i in range(n) if i not in unreadable]
+    detections, unreadable = detect_recording(rec, cfg.tags)
+    usable = [i for i in range(len(rec.frames)) if i not in unreadable]
     result = annotate([detections[i] for i in usable], specs, [rec.cameras[i].K for i in usable], cfg.annotate,
                       T_base_cam=None if rec.T_base_cam is None else [rec.T_base_cam[i] for i in usable],
                       phases=None if rec.phases is None else [rec.phases[i] for i in usable])
     ratios = []
     for j, i in enumerate(usable):
-        if depths[i] is not None and result.phases[j] == "fixture_on":
-            ratios += tag_depth_ratios(result.frame_poses[j], specs, depths[i], rec.cameras[i].K)
+        if rec.depth_paths[i] is not None and result.phases[j] == "fixture_on":
+            ratios += tag_depth_ratios(result.frame_poses[j], specs, rec.depth(i), rec.cameras[i].K)
     check_tag_size_by_depth(ratios, [s.name for s in specs], cfg.annotate)
 
     objects = [(k, o) for k, f in enumerate(fixtures) for o in f.spec.objects]
@@ -168,28 +174,21 @@ def run_annotation(cfg: AnnotateJob) -> dict:
     scene_camera, scene_gt, scene_gt_info, frames_record, depth_diffs = {}, {}, {}, {}, []
     try:
         for j, i in enumerate(usable):
-            cam = rec.cameras[i]
-            T_cam = result.T_cam_obj[j]
+            cam, T_cam, depth = rec.cameras[i], result.T_cam_obj[j], rec.depth(i)
             bodies = [Body(fixtures[k].models[o.key].vertices, fixtures[k].models[o.key].faces, T_cam[o.key]) for k, o in objects]
-            on = result.phases[j] in ("fixture_on", "reattached")
-            occluders = []
-            if on:
-                for k, f in enumerate(fixtures):
-                    T_cam_frame = np.linalg.inv(rec.T_base_cam[i]) @ result.fixtures[k].T_base_frame \
-                        if rec.T_base_cam is not None else result.fixtures[k].T_base_frame
-                    occluders.append(Body(np.asarray(f.mesh.vertices), np.asarray(f.mesh.faces), T_cam_frame))
+            occluders = [Body(np.asarray(f.mesh.vertices), np.asarray(f.mesh.faces), _T_cam_base(rec, i) @ r.T_base_frame)
+                         for f, r in zip(fixtures, result.fixtures)] if result.phases[j] in ON_PHASES else []
             gt = render_gt(bodies, occluders, [o.obj_id for _, o in objects], cam.K, cam.width, cam.height,
-                           captured=depths[i], delta=cfg.annotate.visib_delta_mm * 1e-3)
-            depth_diffs.append(depth_differences(gt, [o.key for _, o in objects], depths[i]) if depths[i] is not None else None)
-            ext, rgb_bytes, depth_bytes = _bop_image_bytes(rec, i, images[i], depths[i])
+                           captured=depth, delta=cfg.annotate.visib_delta_mm * 1e-3)
+            depth_diffs.append(None if depth is None else depth_differences(gt, [o.key for _, o in objects], depth))
+            ext, rgb_bytes, depth_bytes = _bop_image_bytes(rec, i, rec.image(i), depth)
             write_atomic(scene / "rgb" / f"{i:06d}{ext}", rgb_bytes)
             if depth_bytes is not None:
                 write_atomic(scene / "depth" / f"{i:06d}.png", depth_bytes)
             for g, (full, seen) in enumerate(zip(gt.masks, gt.visible)):
                 write_atomic(scene / "mask" / f"{i:06d}_{g:06d}.png", mask_png(full))
                 write_atomic(scene / "mask_visib" / f"{i:06d}_{g:06d}.png", mask_png(seen))
-            record = camera_record(cam.K, np.linalg.inv(rec.T_base_cam[i]) if rec.T_base_cam is not None else np.eye(4),
-                                   cam.depth_scale)
+            record = camera_record(cam.K, _T_cam_base(rec, i), cam.depth_scale)
             if rec.T_base_cam is None:
                 del record["cam_R_w2c"], record["cam_t_w2c"]
             scene_camera[i] = record
