@@ -535,20 +535,16 @@ class _Checker:
         norm = self.normalisation[base]
         values, has = channel.from_bop(coded, schema.GtContext(None, np.asarray(norm["min"], np.float64),
                                                                np.asarray(norm["size"], np.float64)))
-        ys, xs = np.nonzero(has)
-        if len(ys) < self.limits.min_pixels:
+        seen = self.model_values(
+            where, path, channel, obj_id, has, bbox_visib,
+            lambda ys, xs: bop_checks.canonical_coordinates(self.models[obj_id][1], canonical, faces, K, R, t, ys, xs))
+        if seen is None:
             return
-        x, y = bbox_visib[:2]
-        expected = bop_checks.canonical_coordinates(self.models[obj_id][1], canonical, faces, K, R, t, ys + y, xs + x)
-        hit = np.isfinite(expected).all(axis=1)
-        if hit.sum() < self.limits.visib_hit_fraction * len(ys):
-            self.fail(where, path, "xyz", f"only {int(hit.sum())} of {len(ys)} pixels with coordinates see the model of "
-                                          f"obj {obj_id} at this pose")
-            return
-        error = np.linalg.norm(values[ys[hit], xs[hit]].astype(np.float64) * 1000.0 - expected[hit], axis=1)
+        ys, xs, expected = seen
+        error = np.linalg.norm(values[ys, xs].astype(np.float64) * 1000.0 - expected, axis=1)
         if np.median(error) > self.limits.xyz_median_mm:
             self.fail(where, path, "xyz", f"median |xyz - canonical coordinates of the surface seen| {np.median(error):.2f} "
-                                          f"mm over {int(hit.sum())} pixels (limit {self.limits.xyz_median_mm} mm)")
+                                          f"mm over {len(ys)} pixels (limit {self.limits.xyz_median_mm} mm)")
 
     def normal_geometry(self, where, channel, path, coded, obj_id, bbox_visib, K, R, t) -> None:
         """The decoded normal map against the face normals of the posed model (its own mesh) at each
@@ -556,23 +552,35 @@ class _Checker:
         if obj_id not in self.meshes:
             return
         values, has = channel.from_bop(coded, schema.GtContext(None))
-        ys, xs = np.nonzero(has)
-        if len(ys) < self.limits.min_pixels:
-            return
         vertices, faces = self.meshes[obj_id]
-        x, y = bbox_visib[:2]
-        expected = bop_checks.surface_normals(self.models[obj_id][1], vertices, faces, K, R, t, ys + y, xs + x)
-        hit = np.isfinite(expected).all(axis=1)
-        if hit.sum() < self.limits.visib_hit_fraction * len(ys):
-            self.fail(where, path, "normal", f"only {int(hit.sum())} of {len(ys)} pixels with normals see the model of "
-                                             f"obj {obj_id} at this pose")
+        seen = self.model_values(
+            where, path, channel, obj_id, has, bbox_visib,
+            lambda ys, xs: bop_checks.surface_normals(self.models[obj_id][1], vertices, faces, K, R, t, ys, xs))
+        if seen is None:
             return
-        cosine = np.einsum("nc,nc->n", values[ys[hit], xs[hit]].astype(np.float64), expected[hit])
+        ys, xs, expected = seen
+        cosine = np.einsum("nc,nc->n", values[ys, xs].astype(np.float64), expected)
         angle = np.degrees(np.median(np.arccos(np.clip(cosine, -1.0, 1.0))))
         if angle > self.limits.normal_median_deg:
             self.fail(where, path, "normal", f"median angle between the normals and the model's face normals "
-                                             f"{angle:.2f} deg over {int(hit.sum())} pixels (limit "
+                                             f"{angle:.2f} deg over {len(ys)} pixels (limit "
                                              f"{self.limits.normal_median_deg} deg)")
+
+    def model_values(self, where, path, channel, obj_id, has, bbox_visib, expected_at):
+        """(rows, columns in the crop, expected values) at the pixels of ``has`` whose ray hits the
+        posed model, ``expected_at(image rows, image columns)`` giving NaN on a miss; None when too
+        few pixels have values, or (a violation) too few of them see the model."""
+        ys, xs = np.nonzero(has)
+        if len(ys) < self.limits.min_pixels:
+            return None
+        x, y = bbox_visib[:2]
+        expected = expected_at(ys + y, xs + x)
+        hit = np.isfinite(expected).all(axis=1)
+        if hit.sum() < self.limits.visib_hit_fraction * len(ys):
+            self.fail(where, path, channel.check, f"only {int(hit.sum())} of {len(ys)} pixels with values see the model "
+                                                  f"of obj {obj_id} at this pose")
+            return None
+        return ys[hit], xs[hit], expected[hit]
 
     def check_info(self, where, info_path, folder, im_id, gt_id, info, full, seen, depth, shape) -> None:
         if not isinstance(info, dict):
