@@ -76,7 +76,8 @@ class RecordSimConfig:
         require(len(self.distances_m) == len(self.elevations_deg) > 0, "elevations_deg",
                 f"one elevation per distance: {list(self.distances_m)} vs {list(self.elevations_deg)}")
         require(all(d > 0.1 for d in self.distances_m), "distances_m", f"must be > 0.1 m, got {list(self.distances_m)}")
-        require(all(5 <= e <= 90 for e in self.elevations_deg), "elevations_deg", f"must be in [5, 90], got {list(self.elevations_deg)}")
+        require(all(5 <= e <= 90 for e in self.elevations_deg), "elevations_deg",
+                f"must be in [5, 90], got {list(self.elevations_deg)}")
         require(len(self.azimuths_deg) > 0, "azimuths_deg", "needs at least one view")
         require(1 <= self.supersample <= 4, "supersample", f"must be in 1..4, got {self.supersample}")
         require(self.n_on >= 1, "n_on", f"at least one fixture-on frame per view, got {self.n_on}")
@@ -216,8 +217,8 @@ def _surfaces(fixtures, T_world_frame, with_fixture: bool, pixels_per_cell: int)
             out.append(Surface(ObjectModel(0, f"fixture {fx.spec.name}", fx.vertices, fx.faces), T, base_color=FIXTURE_RGB,
                                smooth=False))
             for tag in fx.spec.tags:
-                out.append(Surface(sticker_model(tag.family, tag.tag_id, tag.size, fx.margin_cells, pixels_per_cell), T @ tag.T_frame_tag,
-                                   specular=0.05, smooth=False))
+                sticker = sticker_model(tag.family, tag.tag_id, tag.size, fx.margin_cells, pixels_per_cell)
+                out.append(Surface(sticker, T @ tag.T_frame_tag, specular=0.05, smooth=False))
     return out
 
 

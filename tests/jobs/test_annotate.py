@@ -24,7 +24,8 @@ def make_fixture(root, size_mm=40.0):
     """FIXDIR/000006_teabox with fixture.json (one tag, id 5, 4 cm above the object's centre) and a plate as fixture.stl."""
     folder = root / "000006_teabox"
     write_json(folder / "fixture.json", fixture_record(size_mm=size_mm))
-    write_stl_mm(folder / "fixture.stl", trimesh.creation.box((0.06, 0.06, 0.004), trimesh.transformations.translation_matrix([0, 0, 0.038])))
+    plate = trimesh.creation.box((0.06, 0.06, 0.004), trimesh.transformations.translation_matrix([0, 0, 0.038]))
+    write_stl_mm(folder / "fixture.stl", plate)
     return root
 
 
@@ -40,7 +41,8 @@ def make_recording(root, n=4, *, phases=("fixture_on", "fixture_on", "fixture_of
         image = render_tags_view("tag36h11", tags, 0.04, K, (640, 480))
         write_png(root / "rgb" / f"{k:06d}.png", image if dist is None else distort(image, K, dist))
     stems = [f"{k:06d}" for k in range(n)]
-    write_recording(root, CameraInfo(K, None if dist is None else np.asarray(dist), width, 480), stems, T_base_cam=cams if poses else None, phases=list(phases))
+    camera = CameraInfo(K, None if dist is None else np.asarray(dist), width, 480)
+    write_recording(root, camera, stems, T_base_cam=cams if poses else None, phases=list(phases))
     return root
 
 
@@ -76,6 +78,15 @@ def test_annotates_fixture_off_frames_through_poses_into_a_bop_split(tmp_path):
     report = json.loads((tmp_path / "bop" / "accuracy.json").read_text())
     assert set(report) == {"depth", "detection", "removal"}  # no depth, no truth.json here
     assert (tmp_path / "bop" / "accuracy.png").is_file()
+
+
+def test_without_poses_the_camera_is_static_and_scene_camera_has_no_w2c(tmp_path):
+    fixtures = make_fixture(tmp_path / "fix")
+    rec = make_recording(tmp_path / "rec", n=3, phases=["fixture_on"] * 3, poses=False)
+    result = run_annotation(job(tmp_path, rec, fixtures))
+    assert result["annotation"].source == "static"
+    cameras = json.loads((tmp_path / "bop" / "test" / "000000" / "scene_camera.json").read_text())
+    assert set(cameras["0"]) == {"cam_K", "depth_scale"}
 
 
 def test_distorted_images_are_undistorted_before_detection(tmp_path):
