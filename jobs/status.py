@@ -10,7 +10,7 @@ import json
 import sys
 
 from storage.runstore import RunStore, read_sweep
-from storage.shards import format_megabytes, megabytes_per_frame
+from storage.shards import format_megabytes, sampled_megabytes_per_frame
 
 
 def format_status(status: dict) -> str:
@@ -77,7 +77,8 @@ def main(argv: list[str] | None = None) -> None:
         store = RunStore(args.run)
         states = store.shard_states()
         status = store.status(states)
-        status["mb_per_frame"] = megabytes_per_frame(s.record for s in states if s.state == "committed")
+        status["mb_per_frame"] = sampled_megabytes_per_frame(store.location,
+                                                             [s.shard_id for s in states if s.state == "committed"])
     except (FileNotFoundError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)

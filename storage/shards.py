@@ -7,6 +7,7 @@ Checksums are over decoded array bytes, so they compare runs independently of co
 """
 from __future__ import annotations
 
+import json
 import time
 import zlib
 from collections.abc import Iterator, Mapping
@@ -33,9 +34,18 @@ def megabytes_per_frame(records) -> dict[str, float]:
     return {name: size / frames / 1e6 for name, size in sorted(totals.items(), key=lambda kv: -kv[1])} if frames else {}
 
 
+def sampled_megabytes_per_frame(location: Location, shard_ids: list[int], most: int = 32) -> dict[str, float]:
+    """``megabytes_per_frame`` over the commit records of up to ``most`` of ``shard_ids`` spread
+    evenly (one concurrent read; a run's shards are alike, so a sample is its figure)."""
+    step = max(1, -(-len(shard_ids) // most))
+    paths = [schema.shard_commit(shard_id) for shard_id in sorted(shard_ids)[::step]]
+    return megabytes_per_frame(json.loads(data) for data in location.read_many(paths).values())
+
+
 def format_megabytes(per_array: dict[str, float]) -> str:
-    """'2.61 MB: xyz 1.40, rgb 0.87, ...' of ``megabytes_per_frame``'s figures."""
-    return f"{sum(per_array.values()):.2f} MB: " + ", ".join(f"{name} {mb:.3f}" for name, mb in per_array.items())
+    """'2.61 MB: xyz 1.400, rgb 0.870, ...' of ``megabytes_per_frame``'s figures (arrays under 1 kB left out)."""
+    return f"{sum(per_array.values()):.2f} MB: " + ", ".join(f"{name} {mb:.3f}" for name, mb in per_array.items()
+                                                            if mb >= 0.001)
 
 
 class Checksum:

@@ -5,7 +5,8 @@ import zarr
 from storage import schema
 from storage.images import decode_image, encode_image
 from storage.location import Location
-from storage.shards import ShardReader, ShardWriter
+from storage.shards import (ShardReader, ShardWriter, format_megabytes, megabytes_per_frame,
+                            sampled_megabytes_per_frame)
 from tests.storage.synthetic_frames import NORMALISATION, random_frame
 
 
@@ -136,3 +137,16 @@ def test_codec_changes_bytes_at_rest_but_not_checksums(tmp_path):
         assert ShardReader(location, 0).checksums() == records[codec]["checksums"]
     assert records["lz4"]["checksums"] == records["zstd"]["checksums"]
     assert all(v.startswith("crc32:") for v in records["lz4"]["checksums"].values())
+
+
+def test_megabytes_per_frame_per_array_from_commit_records(tmp_path):
+    location = Location(str(tmp_path))
+    rng = np.random.default_rng(8)
+    records = [write_shard(location, shard_id, [random_frame(rng) for _ in range(2 + shard_id)]) for shard_id in range(3)]
+    per_array = megabytes_per_frame(records)
+    assert set(per_array) == set(schema.CHANNELS) and list(per_array.values()) == sorted(per_array.values(), reverse=True)
+    frames = sum(r["n_frames"] for r in records)
+    assert per_array["rgb"] == pytest.approx(sum(r["array_bytes"]["rgb"] for r in records) / frames / 1e6)
+    assert sampled_megabytes_per_frame(location, [0, 1, 2]) == per_array
+    assert sampled_megabytes_per_frame(location, [0, 1, 2], most=1) == megabytes_per_frame(records[:1])
+    assert format_megabytes({"xyz": 0.5, "rgb": 0.25, "K": 1e-5}) == "0.75 MB: xyz 0.500, rgb 0.250"
