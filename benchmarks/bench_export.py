@@ -113,7 +113,7 @@ def main() -> None:
               f"= {1 / render_s:6.1f} frames/s/core")
         configs = (("BOP core (jpg + depth + masks + JSON)", bop.BopExportConfig(xyz=False, coco=False)),
                    ("  + scene_gt_coco.json (RLE)", bop.BopExportConfig(xyz=False, coco=True)),
-                   ("  + xyz/ maps (full export)", bop.BopExportConfig(xyz=True, coco=True)),
+                   ("  + xyz/ and normal/ maps (full export)", bop.BopExportConfig(xyz=True, coco=True)),
                    ("full export, png rgb", bop.BopExportConfig(rgb_format="png")))
         best = {label: (np.inf, np.inf) for label, _ in configs}
         for _ in range(ROUNDS):  # interleaved, best of each: other load on the machine only ever adds time
