@@ -269,7 +269,7 @@ def run_training(data: str, source: FrameSource, config: TrainConfig, out_dir: s
         log.info("extracted %d crops in %.1f s", sum(len(d) for d in datasets.values()), time.perf_counter() - start)
 
     torch.manual_seed(config.seed)
-    model = Pix2PoseNet(config.model).to(device)
+    model = Pix2PoseNet(config.model, n_objects=len(source.objects)).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=o.lr, weight_decay=o.weight_decay)
     scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=o.lr_gamma)
     fingerprint = curve_fingerprint(data, config) | ({"init": init} if init else {})
@@ -327,8 +327,9 @@ def run_training(data: str, source: FrameSource, config: TrainConfig, out_dir: s
     write_results(out / "results.csv", estimates)
     write_targets(out / "targets.json", targets)
     if init:
-        before, *_ = evaluate_model(load_init(init, Pix2PoseNet(config.model).to(device), fingerprint, device),
-                                    source, datasets["test"], test_loader, config, device, names)
+        initial = load_init(init, Pix2PoseNet(config.model, n_objects=len(source.objects)).to(device), fingerprint,
+                            device)
+        before, *_ = evaluate_model(initial, source, datasets["test"], test_loader, config, device, names)
         metrics["before"] = {k: before[k] for k in HEADLINE}
         metrics["init"] = init
         log.info("before fine-tuning: %s", ", ".join(f"{k} {_fmt(before[k])}" for k in HEADLINE))

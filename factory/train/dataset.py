@@ -309,7 +309,8 @@ class CropDataset(torch.utils.data.Dataset):
     Keys: rgb, xyz, mask, crop_to_image, K, T_m2c, obj_id, variant_id (see ``crop_tensors``),
     sym_A (S, 3, 3) / sym_b (S, 3) float32 (the object's symmetries in normalised coordinates,
     padded with the identity to the largest S of the objects table), site (3,) float32 (the
-    crop's scale-invariant translation, ``pose.site_target``), item (int).
+    crop's scale-invariant translation, ``pose.site_target``), obj_index (int64: the object's
+    rank among the sorted obj_ids of ``source.objects``, for per-object heads), item (int).
 
     ``dataset[i]`` is the plain crop; ``dataset[(epoch, i)]`` (from ``EpochSampler``) is crop i
     augmented with a generator derived from (seed, epoch, i). ``cache=True`` keeps the plain
@@ -332,6 +333,7 @@ class CropDataset(torch.utils.data.Dataset):
         self.n_sym = max((len(A) for A, _ in syms.values()), default=1)
         self._sym = {k: (np.concatenate([A, np.repeat(A[:1], self.n_sym - len(A), 0)]),
                          np.concatenate([b, np.repeat(b[:1], self.n_sym - len(b), 0)])) for k, (A, b) in syms.items()}
+        self._index = {obj_id: k for k, obj_id in enumerate(sorted(source.objects))}
         self._crops: dict[int, Crop] = {}
         self._frames: OrderedDict = OrderedDict()
 
@@ -390,5 +392,6 @@ class CropDataset(torch.utils.data.Dataset):
         entry = self.source.objects[crop.obj_id]
         out["site"] = torch.from_numpy(site_target(crop.T_m2c, crop.K, crop.crop_to_image, crop.size,
                                                    entry.diameter).astype(np.float32))
+        out["obj_index"] = torch.tensor(self._index[crop.obj_id])
         out["item"] = torch.tensor(int(i))
         return out

@@ -93,7 +93,8 @@ class TrainConfig:
                 f"{self.crop.size} px is not divisible by 2**model.depth = {factor}")
 
 
-def _to(batch: Mapping[str, torch.Tensor], device: torch.device, keys=("rgb", "xyz", "mask", "sym_A", "sym_b", "site")):
+def _to(batch: Mapping[str, torch.Tensor], device: torch.device,
+        keys=("rgb", "xyz", "mask", "sym_A", "sym_b", "site", "obj_index")):
     return {k: batch[k].to(device, non_blocking=True) for k in keys if k in batch}
 
 
@@ -106,7 +107,7 @@ def train_epoch(model: torch.nn.Module, loader, optimizer: torch.optim.Optimizer
     count = 0
     for step, batch in enumerate(loader):
         b = _to(batch, device)
-        out = model(b["rgb"])
+        out = model(b["rgb"], b.get("obj_index"))
         loss, parts = pix2pose_loss(out, b, loss_config)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -131,7 +132,7 @@ def evaluate_losses(model: torch.nn.Module, loader, loss_config: LossConfig, dev
     count = 0
     for batch in loader:
         b = _to(batch, device)
-        loss, parts = pix2pose_loss(model(b["rgb"]), b, loss_config)
+        loss, parts = pix2pose_loss(model(b["rgb"], b.get("obj_index")), b, loss_config)
         n = b["rgb"].shape[0]
         count += n
         sums["loss"] += float(loss) * n
@@ -164,7 +165,8 @@ def evaluate_poses(model: torch.nn.Module, loader, objects: Mapping[int, ObjectE
     total = len(loader.dataset) if hasattr(loader, "dataset") else 0
     pick = set(np.linspace(0, max(total - 1, 0), n_samples).round().astype(int).tolist()) if n_samples else set()
     for batch in loader:
-        out = model(batch["rgb"].to(device))
+        index = batch.get("obj_index")
+        out = model(batch["rgb"].to(device), None if index is None else index.to(device))
         xyz = out["xyz"].permute(0, 2, 3, 1).cpu().numpy()
         mask = torch.sigmoid(out["mask_logit"])[:, 0].cpu().numpy()
         err = out["error"][:, 0].cpu().numpy()

@@ -14,6 +14,7 @@ scale it for a GPU), with two cheap aids:
 regressed from the pooled bottleneck.
 """
 from dataclasses import dataclass
+from typing import Optional
 
 import torch
 from torch import nn
@@ -28,13 +29,17 @@ class ModelConfig:
     depth : number of stride-2 levels (the crop side must be divisible by 2**depth).
     coord_channels : feed the crop-pixel position as 2 extra input channels.
     global_latent : width of the fully connected bottleneck (0 = none).
-    translation_head : also regress the crop's SITE (3 numbers) from the bottleneck."""
+    translation_head : also regress the crop's SITE (3 numbers) from the bottleneck.
+    per_object_heads : one coordinate head (3 channels) per object, picked by the crop's object
+        index (Pix2Pose trains a network per object; the detector names the object), instead of
+        one head that must also recognise the object."""
 
     base_channels: int = 16
     depth: int = 3
     coord_channels: bool = True
     global_latent: int = 256
     translation_head: bool = False
+    per_object_heads: bool = False
 
     def __post_init__(self):
         require(4 <= self.base_channels <= 256, "base_channels", f"{self.base_channels} is outside 4..256")
@@ -72,12 +77,15 @@ class Pix2PoseNet(nn.Module):
     mask_logit (B, 1, N, N): visible-foreground logit;
     error (B, 1, N, N) in [0, 1] (sigmoid): predicted per-pixel |xyz error| (channel mean);
     site (B, 3), with ``translation_head`` only: the predicted SITE.
+    With ``per_object_heads`` the net has ``n_objects`` coordinate heads and ``forward`` takes
+    ``obj_index`` (B,) int64, each crop's object in 0..n_objects-1 (sorted obj_ids).
     """
 
     MEAN, STD = 0.45, 0.25
 
-    def __init__(self, config: ModelConfig = ModelConfig()):
+    def __init__(self, config: ModelConfig = ModelConfig(), n_objects: int = 1):
         super().__init__()
+        self.n_xyz = n_objects if config.per_object_heads else 1
         c = config.base_channels
         widths = [min(c * 2 ** i, 8 * c) for i in range(config.depth + 1)]
         self.factor = 2 ** config.depth
@@ -86,12 +94,12 @@ class Pix2PoseNet(nn.Module):
         self.down = nn.ModuleList(_block(widths[i], widths[i + 1], stride=2) for i in range(config.depth))
         self.context = GlobalContext(widths[-1], config.global_latent) if config.global_latent else nn.Identity()
         self.up = nn.ModuleList(_block(widths[i + 1] + widths[i], widths[i]) for i in reversed(range(config.depth)))
-        self.head = nn.Conv2d(widths[0], 5, 1)
+        self.head = nn.Conv2d(widths[0], 3 * self.n_xyz + 2, 1)
         grid = GlobalContext.GRID
         self.site = nn.Sequential(nn.AdaptiveAvgPool2d(grid), nn.Flatten(), nn.Linear(widths[-1] * grid * grid, 128),
                                   nn.ReLU(inplace=True), nn.Linear(128, 3)) if config.translation_head else None
 
-    def forward(self, rgb: torch.Tensor) -> dict[str, torch.Tensor]:
+    def forward(self, rgb: torch.Tensor, obj_index: Optional[torch.Tensor] = None) -> dict[str, torch.Tensor]:
         if rgb.shape[-1] % self.factor or rgb.shape[-2] % self.factor:
             raise ValueError(f"crop side {tuple(rgb.shape[-2:])} is not divisible by {self.factor}")
         x = (rgb - self.MEAN) / self.STD
@@ -112,7 +120,13 @@ class Pix2PoseNet(nn.Module):
             x = F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=False)
             x = up(torch.cat([x, skips.pop()], dim=1))
         out = self.head(x)
-        result = {"xyz": torch.sigmoid(out[:, :3]), "mask_logit": out[:, 3:4], "error": torch.sigmoid(out[:, 4:5])}
+        xyz = out[:, :3 * self.n_xyz]
+        if self.n_xyz > 1:
+            if obj_index is None:
+                raise ValueError("a net with per-object heads needs each crop's obj_index")
+            xyz = xyz.view(xyz.shape[0], self.n_xyz, 3, *xyz.shape[2:])[torch.arange(xyz.shape[0]), obj_index]
+        rest = out[:, 3 * self.n_xyz:]
+        result = {"xyz": torch.sigmoid(xyz), "mask_logit": rest[:, :1], "error": torch.sigmoid(rest[:, 1:2])}
         if site is not None:
             result["site"] = site
         return result
