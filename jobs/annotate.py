@@ -65,6 +65,7 @@ class LoadedFixture:
     spec: FixtureSpec
     models: dict  # object key -> ObjectModel (metres, object frame)
     mesh: object  # trimesh of the printed part, metres, fixture frame
+    margin_cells: int = 1  # the stickers' white border, cells
 
 
 def object_model(entry: dict, where: str) -> ObjectModel:
@@ -98,7 +99,8 @@ def load_fixtures(root: str) -> list:
         spec = FixtureSpec.from_record(folder.name, record)
         models = {o.key: object_model(entry, f"{folder / 'fixture.json'}: objects[{k}]")
                   for k, (o, entry) in enumerate(zip(spec.objects, record["objects"]))}
-        out.append(LoadedFixture(spec, models, read_fixture_mesh(folder)))
+        margin = int(record.get("config", {}).get("tag", {}).get("margin_cells", 1))
+        out.append(LoadedFixture(spec, models, read_fixture_mesh(folder), margin))
     return out
 
 

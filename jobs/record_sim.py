@@ -44,7 +44,7 @@ def record(fixtures_dir: str, out_dir: str, cfg: RecordSimConfig) -> int:
     out = Path(out_dir)
     if out.exists() and any(out.iterdir()):
         raise ConfigError("out_dir", f"{out} exists and is not empty: give a new folder")
-    fixtures = [SimFixture(f.spec, f.models, np.asarray(f.mesh.vertices), np.asarray(f.mesh.faces, np.int64))
+    fixtures = [SimFixture(f.spec, f.models, np.asarray(f.mesh.vertices), np.asarray(f.mesh.faces, np.int64), f.margin_cells)
                 for f in load_fixtures(fixtures_dir)]
     K, width, height = cfg.camera_matrix()
     stems, poses, phases, truth = [], [], [], []
