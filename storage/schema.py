@@ -338,20 +338,27 @@ def xyz_from_store(coded: np.ndarray, context: FrameContext) -> np.ndarray:
 NORMAL_LEVELS = 65534  # coded value = 1 + round(NORMAL_LEVELS * (n + 1) / 2), 0 = no value
 
 
+def _any_component(values: np.ndarray) -> np.ndarray:
+    """(...) bool: is any of the last axis' 3 components non-zero (one pass per component)."""
+    return (values[..., 0] != 0) | (values[..., 1] != 0) | (values[..., 2] != 0)
+
+
 def encode_normal(normal: np.ndarray) -> np.ndarray:
     """(..., 3) float unit normals -> uint16 file values ``1 + round(65534 * (n + 1) / 2)`` per
-    component (a step of 3.1e-5); an all-zero vector (no surface) -> 0."""
-    has = normal.any(axis=-1)
-    out = np.zeros(normal.shape, np.uint16)
-    out[has] = np.rint((np.clip(normal[has], -1.0, 1.0).astype(np.float64) + 1.0) * (NORMAL_LEVELS / 2.0)) + 1.0
-    return out
+    component, computed in float32 (a step of 3.1e-5, rounding within 1 % of a step of the exact
+    value); an all-zero vector (no surface) -> 0."""
+    half = np.float32(NORMAL_LEVELS / 2.0)
+    coded = np.rint(np.clip(normal, -1.0, 1.0, dtype=np.float32) * half + (half + np.float32(1.0))).astype(np.uint16)
+    coded[~_any_component(normal)] = 0
+    return coded
 
 
 def decode_normal(coded: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Inverse of ``encode_normal``: ((..., 3) float32 normals, unit to 3e-5; (...) bool where a value is)."""
-    has = coded.any(axis=-1)
-    normal = (coded.astype(np.float64) - 1.0) * (2.0 / NORMAL_LEVELS) - 1.0
-    return np.where(has[..., None], normal, 0.0).astype(np.float32), has
+    has = _any_component(coded)
+    normal = (coded.astype(np.float32) - np.float32(1.0)) * np.float32(2.0 / NORMAL_LEVELS) - np.float32(1.0)
+    normal[~has] = 0.0
+    return normal, has
 
 
 def owned(stored: np.ndarray, gt: GtContext) -> np.ndarray:
@@ -386,7 +393,7 @@ FRAME_CHANNELS = (
             BopFiles("normal", "gt", "coded", 3), check="normal",
             to_store=lambda normal, context: encode_normal(normal),
             from_store=lambda coded, context: decode_normal(coded)[0], to_bop=lambda stored, gt: owned(stored, gt),
-            from_bop=lambda coded, gt: decode_normal(coded), resolution=1.0 / NORMAL_LEVELS, codec="gt_image"),
+            from_bop=lambda coded, gt: decode_normal(coded), resolution=1.01 / NORMAL_LEVELS, codec="gt_image"),
     Channel("K", "K", ArraySpec("float64", (3, 3), "camera matrix, pixels", False)),
     Channel("T_w2c", "T_w2c", ArraySpec("float64", (4, 4), "world -> camera (OpenCV axes), metres", False)),
     Channel("scene_index", None, ArraySpec("int32", (), "scene of the shard this frame belongs to", False)),

@@ -30,7 +30,7 @@ def test_round_trip_through_reader_and_plain_zarr(tmp_path):
         assert np.array_equal(back.amodal_bits, frame.amodal_bits)
         assert np.abs(back.xyz - frame.xyz).max() <= 0.1 / schema.XYZ_LEVELS / 2 + 1e-7  # half a step of 10 cm
         assert np.array_equal(back.xyz == 0, frame.xyz == 0)
-        assert np.abs(back.normal - frame.normal).max() <= 1 / schema.NORMAL_LEVELS + 1e-7
+        assert np.abs(back.normal - frame.normal).max() <= schema.CHANNELS["normal"].resolution
         assert np.abs(back.depth - frame.depth).max() <= 0.5e-4 + 1e-7  # half a 0.1 mm step
         assert [g.obj_id for g in back.instances] == [g.obj_id for g in frame.instances]
         assert np.allclose(back.instances[1].T_m2c, frame.instances[1].T_m2c)
