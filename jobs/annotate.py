@@ -156,6 +156,10 @@ def run_annotation(cfg: AnnotateJob) -> dict:
     fixtures = load_fixtures(cfg.fixtures)
     specs = [f.spec for f in fixtures]
     check_tag_sizes(specs, cfg.annotate)
+    families = sorted({t.family for s in specs for t in s.tags})
+    if families != [cfg.tags.family]:
+        raise ConfigError("tags.family", f"the fixtures' tags are {families}, detection looks for {cfg.tags.family}: "
+                                         "set tags.family to theirs (one family per recording)")
     if not cfg.recording:
         raise ConfigError("recording", "must be set: the recording folder (rgb/, camera.json, ...)")
     rec = open_recording(cfg.recording)

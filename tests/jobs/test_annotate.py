@@ -10,7 +10,7 @@ from hydra import compose, initialize_config_dir
 from factory.annotate import AnnotateConfig
 from factory.config import ConfigError
 from factory.recording import distort
-from factory.tags import render_tags_view
+from factory.tags import DetectConfig, render_tags_view
 from jobs.annotate import AnnotateJob, main, run_annotation
 from jobs.common import CONF_DIR
 from storage.bop import open_bop
@@ -125,6 +125,7 @@ def _bad_inputs(tmp_path):
     del poses["T_base_cam"]["000003"]
     (short / "poses.json").write_text(json.dumps(poses))
     cases["short poses"] = (job(tmp_path, short, ok_fix), "3 pose(s) for 4 images")
+    cases["family"] = (job(tmp_path, short, ok_fix, tags=DetectConfig(family="tag25h9")), "set tags.family")
     return cases
 
 
