@@ -6,8 +6,8 @@ height) and returns RGB only; depth, masks, xyz and the BOP GT keep coming from 
 they do not depend on the backend. Materials and lights are domain-randomised after
 BlenderProc's BOP recipe (principled BSDF per object with random roughness, specular and
 metallic, base-colour jitter, random colour temperature and strength of point lights, an
-emissive ceiling panel, a grey environment), every draw from the caller's generator, and
-Cycles' own seed is drawn from it as well.
+emissive ceiling panel, a grey environment; optional depth of field and camera motion blur),
+every draw from the caller's generator, and Cycles' own seed is drawn from it as well.
 
 Blender is one process-wide state: ``bpy`` is imported on first use (so this module imports
 without it), and each ``CyclesRenderer`` clears the data of the one before (no re-import, so a
@@ -62,6 +62,9 @@ class CyclesConfig:
         ceiling_size, ceiling_height : metres. world_strength : grey environment light.
     dof_prob : chance that a view has depth of field, focused on the scene centre, at an
         f-number drawn from fstop.
+    motion_blur_prob : chance that a view has camera motion blur: during the exposure the camera
+        moves along a random direction by a length drawn from motion_blur_shift (metres), centred
+        on the view's pose (the GT's).
     """
 
     samples: int = 8
@@ -89,6 +92,8 @@ class CyclesConfig:
     world_strength: List[float] = field(default_factory=lambda: [0.05, 0.3])
     dof_prob: float = 0.0
     fstop: List[float] = field(default_factory=lambda: [2.0, 11.0])
+    motion_blur_prob: float = 0.0
+    motion_blur_shift: List[float] = field(default_factory=lambda: [0.002, 0.01])
 
     def __post_init__(self):
         require(1 <= self.samples <= 65536, "samples", f"must be in 1..65536, got {self.samples}")
@@ -112,6 +117,8 @@ class CyclesConfig:
         require(self.ceiling_size > 0, "ceiling_size", f"must be > 0, got {self.ceiling_size}")
         require(0.0 <= self.dof_prob <= 1.0, "dof_prob", f"must be in [0, 1], got {self.dof_prob}")
         require_range(self.fstop, "fstop", low=0.1)
+        require(0.0 <= self.motion_blur_prob <= 1.0, "motion_blur_prob", f"must be in [0, 1], got {self.motion_blur_prob}")
+        require_range(self.motion_blur_shift, "motion_blur_shift", low=0.0)
 
 
 def available() -> bool:
@@ -422,6 +429,7 @@ class CyclesRenderer:
         if dof.use_dof:
             dof.focus_distance = float(max((np.asarray(T_w2c) @ [*self.focus, 1.0])[2], 0.05))
             dof.aperture_fstop = float(rng.uniform(*self.cfg.fstop))
+        self._motion_blur(rng=rng)
         with tempfile.TemporaryDirectory() as folder:
             path = os.path.join(folder, "rgb.png")
             self.scene.render.filepath = path
@@ -432,6 +440,24 @@ class CyclesRenderer:
             raise RuntimeError(f"Cycles wrote no {width} x {height} image")
         return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
+    def _motion_blur(self, *, rng: np.random.Generator) -> None:
+        """Camera motion blur or none, per ``cfg.motion_blur_prob``: the shutter (position START,
+        length one frame) spans frames 1 and 2, keyed linearly at eye -/+ half the shift."""
+        camera, render = self.camera, self.scene.render
+        camera.animation_data_clear()
+        render.use_motion_blur = bool(rng.uniform() < self.cfg.motion_blur_prob)
+        if not render.use_motion_blur:
+            return
+        direction = rng.normal(size=3)
+        shift = direction / np.linalg.norm(direction) * rng.uniform(*self.cfg.motion_blur_shift)
+        render.motion_blur_position, render.motion_blur_shutter = "START", 1.0
+        self.bpy.context.preferences.edit.keyframe_new_interpolation_type = "LINEAR"
+        eye = np.array(camera.location)
+        for frame, sign in ((1, -0.5), (2, 0.5)):
+            camera.location = [float(x) for x in eye + sign * shift]
+            camera.keyframe_insert("location", frame=frame)
+        self.scene.frame_set(1)
+
     def object_index(self, K: np.ndarray, T_w2c: np.ndarray, width: int, height: int) -> np.ndarray:
         """(height, width) int32 instance id per pixel from Cycles' object-index pass (0: scenery, sky).
 
@@ -440,6 +466,8 @@ class CyclesRenderer:
         """
         self._place_camera(K, T_w2c, width, height)
         scene, bpy = self.scene, self.bpy
+        self.camera.animation_data_clear()
+        scene.render.use_motion_blur = False
         saved = (scene.cycles.samples, scene.cycles.filter_width, scene.cycles.use_denoising,
                  scene.cycles.use_adaptive_sampling, self.camera.data.dof.use_dof)
         scene.view_layers[0].use_pass_object_index = True  # before the node: it adds the socket

@@ -95,6 +95,21 @@ def test_same_seed_same_image_other_seed_other_image(inputs):
     assert not np.array_equal(first, image(0, 1))  # Cycles' seed is drawn per view
 
 
+@needs_bpy
+@pytest.mark.parametrize("option", [dict(dof_prob=1.0, fstop=[0.2, 0.2]),
+                                    dict(motion_blur_prob=1.0, motion_blur_shift=[0.05, 0.05])])
+def test_depth_of_field_and_motion_blur_soften_the_image(inputs, option):
+    camera = CameraConfig(width=64, height=48, fx=80.0, fy=80.0, n_views=1)
+
+    def image(**cfg):
+        scene = scene_of(inputs, "cycles", camera, samples=16, denoiser="oidn", **cfg)
+        return next(scene.frames(rng=np.random.default_rng(0))).rgb.astype(float).mean(-1)
+
+    sharp, soft = image(), image(**option)
+    detail = [np.abs(np.diff(img, axis=1)).mean() + np.abs(np.diff(img, axis=0)).mean() for img in (sharp, soft)]
+    assert detail[1] < 0.8 * detail[0], detail
+
+
 def _quad(texture=None, vertex_colors=None) -> ObjectModel:
     """A 0.2 m square facing the camera (-z); vertices 0, 1 at the bottom of the image (y down), UV v = 0 there."""
     vertices = np.array([[-0.1, 0.1, 0.0], [0.1, 0.1, 0.0], [0.1, -0.1, 0.0], [-0.1, -0.1, 0.0]])
