@@ -4,13 +4,13 @@
   few bounces, persistent data between the views of a scene), the 7+6 scene; baseline: our
   renderer's full-GT frame on the same views.
 - noise left: PSNR of each setting against a 1024-sample, undenoised reference of the same
-  scene and view, both at a reduced resolution (BENCH_CYCLES_REF, default 160 x 120: 1024
+  scene and view, both at a reduced resolution (BENCH_CYCLES_REF, default 128 x 96: 1024
   samples at 640 x 480 take many minutes on this CPU).
 - the BOP'20 recipe (scene=bop_pbr: 20 + 10 objects, 25 views a scene, render=cycles
   defaults): frames/s from a few views plus the scene build, projected to 50 K frames.
 - memory: resident set size over BENCH_CYCLES_SCENES (200) tiny scenes in one process (each a
   new CyclesRenderer: Blender's data reset, bpy imported once).
-Threads: BENCH_CYCLES_THREADS (default 2, this machine's cores); views timed after the first: BENCH_CYCLES_VIEWS (1).
+Threads: BENCH_CYCLES_THREADS (default 2, this machine's cores).
 """
 import dataclasses
 import os
@@ -28,8 +28,7 @@ from factory.rng import derive_rng
 from factory.scene import SceneConfig, build_scene
 
 THREADS = int(os.environ.get("BENCH_CYCLES_THREADS", "2"))
-N_VIEWS = int(os.environ.get("BENCH_CYCLES_VIEWS", "1"))
-REF_WIDTH = int(os.environ.get("BENCH_CYCLES_REF", "160"))
+REF_WIDTH = int(os.environ.get("BENCH_CYCLES_REF", "128"))
 N_SCENES = int(os.environ.get("BENCH_CYCLES_SCENES", "200"))
 SAMPLES = tuple(sorted({CyclesConfig().samples, 16, 64, 256}))
 BLENDERPROC_GPU_S = (1.0, 4.0)  # BlenderProc's published seconds per BOP image on a GPU
@@ -53,27 +52,29 @@ def scene_for(targets, distractors, scene_cfg: SceneConfig, n_views: int, seed: 
     return scene, camera, time.perf_counter() - start
 
 
-def ours_ms(scene, camera) -> float:
-    """Our renderer's full-GT frame (its own RGB with shadow rays), ms, after a warm-up view."""
+def timed(fn) -> tuple[float, float]:
+    """(wall ms, CPU ms of all this process's threads) of ``fn()``: on a shared machine the CPU time
+    is the steadier figure (wall time / threads on an idle machine)."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    fn()
+    return (time.perf_counter() - wall) * 1000, (time.process_time() - cpu) * 1000
+
+
+def ours_ms(scene, camera) -> tuple[float, float]:
+    """Our renderer's full-GT frame (its own RGB with shadow rays) after a warm-up view: (wall, CPU) ms."""
     renderer = scene.renderer
     renderer.cfg = dataclasses.replace(renderer.cfg, shadows=True)
     rng = np.random.default_rng(0)
     renderer.render(scene.K, scene.views[0], camera.width, camera.height, rng=rng)
-    start = time.perf_counter()
-    for T_w2c in scene.views:
-        renderer.render(scene.K, T_w2c, camera.width, camera.height, rng=rng)
-    return (time.perf_counter() - start) / len(scene.views) * 1000
+    wall, cpu = timed(lambda: [renderer.render(scene.K, T, camera.width, camera.height, rng=rng) for T in scene.views])
+    return wall / len(scene.views), cpu / len(scene.views)
 
 
 def cycles_ms(cycles: CyclesRenderer, scene, camera, samples: int) -> tuple[float, float]:
-    """(first view ms, ms per later view) at ``samples``; the first includes Blender's scene sync and BVH."""
+    """(wall, CPU) ms of one later view at ``samples`` (the scene is synced and its BVH built already)."""
     cycles.scene.cycles.samples = samples
-    times = []
-    for T_w2c in scene.views:
-        start = time.perf_counter()
-        cycles.render(scene.K, T_w2c, camera.width, camera.height, rng=np.random.default_rng(0))
-        times.append(time.perf_counter() - start)
-    return times[0] * 1000, float(np.mean(times[1:] or times)) * 1000
+    return timed(lambda: cycles.render(scene.K, scene.views[-1], camera.width, camera.height,
+                                       rng=np.random.default_rng(0)))
 
 
 def noise_left(cycles: CyclesRenderer, scene, camera) -> dict:
@@ -121,19 +122,22 @@ def main() -> None:
     targets = sources()
     distractors = distractor_objects(n_random_urdfs=40)
     print(f"Cycles (bpy) on {THREADS} threads, CPU; no GPU lent to this machine, so no GPU figures")
-    scene, camera, build_s = scene_for(targets, distractors, SceneConfig(), N_VIEWS + 1, seed=1)
+    scene, camera, build_s = scene_for(targets, distractors, SceneConfig(), 2, seed=1)
     cycles = scene.cycles
-    base = ours_ms(scene, camera)
-    print(f"\n7 targets + 6 distractors, {N_VIEWS} views after the first, 640 x 480 "
-          f"(scene build incl. Blender's copy {build_s:.1f} s):")
-    print(f"  baseline, our renderer's full-GT frame (shadow rays, one core): {base:.0f} ms/frame")
+    base_wall, base_cpu = ours_ms(scene, camera)
+    print(f"\n7 targets + 6 distractors, 640 x 480 (scene build incl. Blender's copy {build_s:.1f} s):")
+    print(f"  baseline, our renderer's full-GT frame (shadow rays, one thread): {base_wall:.0f} ms/frame wall, "
+          f"{base_cpu:.0f} ms CPU")
     cfg = cycles.cfg
     print(f"  Cycles: OpenImageDenoise ({cfg.denoise_quality}), adaptive threshold {cfg.adaptive_threshold}, "
-          f"max bounces {cfg.max_bounces}, persistent data")
+          f"max bounces {cfg.max_bounces}, persistent data; wall and CPU ms of a frame (CPU / {THREADS} = wall on "
+          f"an idle machine)")
+    first, _ = timed(lambda: cycles.render(scene.K, scene.views[0], camera.width, camera.height,
+                                           rng=np.random.default_rng(0)))
+    print(f"  first view of the scene at {cfg.samples} samples (Blender's scene sync, BVH): {first:.0f} ms wall")
     for samples in SAMPLES:
-        first, later = cycles_ms(cycles, scene, camera, samples)
-        print(f"  {samples:4d} samples: {later:7.0f} ms/frame  ({later / base:.0f}x ours; first view of the scene "
-              f"{first:.0f} ms)")
+        wall, cpu = cycles_ms(cycles, scene, camera, samples)
+        print(f"  {samples:4d} samples: {wall:7.0f} ms/frame wall, {cpu:7.0f} ms CPU ({cpu / base_cpu:.0f}x ours in CPU)")
     cycles.scene.cycles.samples = cfg.samples
     noise = noise_left(cycles, scene, camera)
     w, h = noise["size"]
@@ -141,14 +145,15 @@ def main() -> None:
           + ", ".join(f"{s} spp {noise[s]:.1f} dB" for s in SAMPLES) + f"; {SAMPLES[0]} spp undenoised {noise['raw']:.1f} dB")
     views = 3
     bop, bop_camera, bop_build = scene_for(targets, distractors, SceneConfig(n_targets=20, n_distractors=10), views, 2)
-    start = time.perf_counter()
-    frames = list(bop.frames(rng=np.random.default_rng(0)))
-    per_view = (time.perf_counter() - start) / len(frames)
+    wall, cpu = timed(lambda: list(bop.frames(rng=np.random.default_rng(0))))
+    per_view, per_view_cpu = wall / 1000 / views, cpu / 1000 / views
     per_frame = per_view + bop_build / 25
     print(f"\nBOP'20 recipe (scene=bop_pbr camera.n_views=25 render=cycles, {bop.cycles.cfg.samples} samples), "
-          f"measured on {views} views: {per_view:.1f} s/view (GT + Cycles) + scene build {bop_build:.1f} s / 25 views")
+          f"measured on {views} views: {per_view:.1f} s/view wall, {per_view_cpu:.1f} s CPU (GT + Cycles) "
+          f"+ scene build {bop_build:.1f} s / 25 views")
     print(f"  {1 / per_frame:.3f} frames/s on this {THREADS}-core CPU; 50 K frames: {50000 * per_frame / 3600:.0f} hours "
-          f"(BlenderProc, published, on a GPU: {BLENDERPROC_GPU_S[0]:.0f}-{BLENDERPROC_GPU_S[1]:.0f} s/image -> "
+          f"(at CPU / {THREADS}, an idle machine: {50000 * (per_view_cpu / THREADS + bop_build / 25) / 3600:.0f} hours; "
+          f"BlenderProc, published, on a GPU: {BLENDERPROC_GPU_S[0]:.0f}-{BLENDERPROC_GPU_S[1]:.0f} s/image -> "
           f"{50000 * BLENDERPROC_GPU_S[0] / 3600:.0f}-{50000 * BLENDERPROC_GPU_S[1] / 3600:.0f} hours)")
     marks = memory(scene)
     print(f"\nmemory over {N_SCENES} tiny Cycles scenes in one process (64 x 48, 1 sample): "
