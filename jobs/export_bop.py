@@ -70,7 +70,7 @@ def export(run_dir: str, out_dir: str, config: BopExportConfig, cluster: Cluster
     finally:
         lock.__exit__(None, None, None)
     seconds = time.perf_counter() - start
-    return {"out_dir": str(root), "exported": [r["key"] for r in outcome.results if "error" not in r],
+    return {"out_dir": str(root), "exported": outcome.done,
             "errors": outcome.failed, "already": plan.done,
             "left": plan.left, "frames": outcome.frames, "seconds": seconds, "cleared_partials": cleared,
             "models": len(plan.models)}

@@ -45,9 +45,10 @@ class ClusterConfig:
 
 @dataclass
 class Outcome:
-    """What a ``map`` did: results in completion order and the failed keys with their reasons."""
+    """What a ``map`` did: the keys done and the failed ones with their reasons, in completion order
+    (results themselves go to ``on_result``; the driver keeps no list of them)."""
 
-    results: list = field(default_factory=list)
+    done: list = field(default_factory=list)
     failed: dict = field(default_factory=dict)  # key -> error text
     frames: int = 0
     seconds: float = 0.0
@@ -111,11 +112,12 @@ class Cluster:
         outcome, start = Outcome(), time.perf_counter()
         with tqdm(total=total, desc=desc, unit=unit, dynamic_ncols=True, mininterval=1.0) as bar:
             def land(result: dict) -> None:
-                outcome.results.append(result)
                 if "error" in result:
                     outcome.failed[result["key"]] = result["error"]
                     tqdm.write(f"{unit} {result['key']} failed: {result['error']}")
-                outcome.frames += int(result.get("n_frames", 0)) if "error" not in result else 0
+                else:
+                    outcome.done.append(result["key"])
+                    outcome.frames += int(result.get("n_frames", 0))
                 if on_result is not None:
                     on_result(result)
                 elapsed = max(time.perf_counter() - start, 1e-9)

@@ -316,7 +316,7 @@ def generate(settings: Settings, cluster: ClusterConfig) -> dict:
     states = store.shard_states()
     write_contact_sheet(store, states)
     status = store.status(states)
-    return {**status, "skipped_committed": ledger.n_shards - len(ledger.todo), "ran": len(outcome.results),
+    return {**status, "skipped_committed": ledger.n_shards - len(ledger.todo), "ran": len(outcome.done) + len(outcome.failed),
             "frames_this_run": outcome.frames, "seconds": outcome.seconds}
 
 
