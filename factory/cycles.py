@@ -262,6 +262,7 @@ class CyclesRenderer:
         c.transparent_max_bounces = 2
         c.caustics_reflective = c.caustics_refractive = False
         c.sample_clamp_indirect = cfg.clamp_indirect
+        c.use_light_tree = False  # it pays off for many lights; ours are at most 9 (-20 % CPU time, measured)
         c.filter_width = cfg.filter_width
         c.use_animated_seed = False
         scene.render.threads_mode = "FIXED"
