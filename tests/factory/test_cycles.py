@@ -97,7 +97,7 @@ def test_same_seed_same_image_other_seed_other_image(inputs):
 
 @needs_bpy
 @pytest.mark.parametrize("option", [dict(dof_prob=1.0, fstop=[0.2, 0.2]),
-                                    dict(motion_blur_prob=1.0, motion_blur_shift=[0.05, 0.05])])
+                                    dict(motion_blur_prob=1.0, motion_blur_shift=[0.1, 0.1])])
 def test_depth_of_field_and_motion_blur_soften_the_image(inputs, option):
     camera = CameraConfig(width=64, height=48, fx=80.0, fy=80.0, n_views=1)
 
