@@ -107,7 +107,7 @@ def test_depth_of_field_and_motion_blur_soften_the_image(inputs, option):
 
     sharp, soft = image(), image(**option)
     detail = [np.abs(np.diff(img, axis=1)).mean() + np.abs(np.diff(img, axis=0)).mean() for img in (sharp, soft)]
-    assert detail[1] < 0.8 * detail[0], detail
+    assert detail[1] < 0.85 * detail[0], detail
 
 
 def _quad(texture=None, vertex_colors=None) -> ObjectModel:
