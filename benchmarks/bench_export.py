@@ -2,7 +2,8 @@
 
 Renders 2 scenes x 6 views of five household objects on a floor with ``factory.render`` (the
 baseline: what generating a frame costs), commits them as one shard, and exports that shard
-in this process (one core) with and without the optional parts. Also derives the gt_info
+in this process (one core) with and without the optional parts (the shard stores every optional
+channel, so the full export writes normal/ too). Also derives the gt_info
 numbers from the masks once, to show what a BlenderProc-style recomputation would cost per
 frame (the export copies them from the store instead) and that both agree.
 """
@@ -19,7 +20,7 @@ from factory.gt import bbox_from_mask
 from factory.objects.household import household_objects
 from factory.objects.model import ObjectModel
 from factory.render import Light, RenderConfig, SceneRenderer, Surface
-from storage import bop
+from storage import bop, schema
 from storage.location import Location
 from storage.runstore import RunStore
 from storage.shards import ShardReader, ShardWriter
@@ -102,7 +103,7 @@ def main() -> None:
         from storage.objects_store import write_canonical
         for model in models:
             write_canonical(location, model, model.vertices, n_variants=0, chunk=1)
-        writer = ShardWriter(location, 0, n, HEIGHT, WIDTH)
+        writer = ShardWriter(location, 0, n, HEIGHT, WIDTH, channels=schema.OPTIONAL_CHANNELS)
         for scene, view, frame in frames:
             writer.add(frame, scene_index=scene, view_index=view)
         writer.commit(seed=0)

@@ -44,7 +44,9 @@ class Frame:
     xyz : (H, W, 3) float32 canonical-model coordinates (metres) of the surface seen, 0 elsewhere.
     normal : (H, W, 3) float32 camera-frame unit face normal of the object triangle seen, turned
         towards the camera (``n . K^-1 [u, v, 1] <= 0``), 0 off objects (background, scenery);
-        None only from a store written before normals were kept.
+        always made by the renderer; None when read from a shard or BOP dataset that does not hold
+        them (``normal`` is an optional channel: ``storage.channels=[normal]``), never zeros, which
+        would claim that no object is seen.
     amodal_bits, visib_bits : (H, W) uint64 bit planes (bit k-1: instance k's silhouette, visible part).
     K : (3, 3) float64.  T_w2c : (4, 4) float64 world -> camera (OpenCV axes).
     """

@@ -41,7 +41,7 @@ from jobs.fanout import Cluster, ClusterConfig
 from storage.location import Location
 from storage.objects_store import (StoredObject, object_done, stored_object_ids, variant_chunk_done,
                                    write_canonical, write_variant_chunk)
-from storage.schema import CODECS, DEFAULT_JPEG_QUALITY, DEFAULT_RGB, RGB_ENCODINGS, use_codec_threads
+from storage.schema import CODECS, DEFAULT_JPEG_QUALITY, DEFAULT_RGB, OPTIONAL_CHANNELS, RGB_ENCODINGS, use_codec_threads
 from storage.runstore import (RunConfigMismatch, RunLocked, RunStore, ShardState, digest, record_sweep,
                               sweep_point_name)
 from storage.shards import ShardWriter
@@ -68,23 +68,28 @@ class RunConfig:
 
 @dataclass
 class StorageConfig:
-    """How bytes are stored. Only ``rgb`` and ``jpeg_quality`` are part of the run's identity: they
-    change the decoded pixels; checksums are of decoded arrays, so codec and clevel do not."""
+    """How bytes are stored. Only ``rgb``, ``jpeg_quality`` and ``channels`` are part of the run's
+    identity: they change the decoded pixels and what the run holds; checksums are of decoded
+    arrays, so codec and clevel do not."""
 
     codec: str = "lz4"
     clevel: int = 5
     rgb: str = DEFAULT_RGB  # jpeg (what the BOP export writes, copied), png (lossless) or raw (Blosc)
     jpeg_quality: int = DEFAULT_JPEG_QUALITY
+    channels: List[str] = field(default_factory=list)  # optional frame channels to store (OPTIONAL_CHANNELS)
 
     def __post_init__(self):
         require_choice(self.codec, "codec", CODECS)
         require(1 <= self.clevel <= 9, "clevel", f"must be in [1, 9], got {self.clevel}")
         require_choice(self.rgb, "rgb", RGB_ENCODINGS)
         require(1 <= self.jpeg_quality <= 100, "jpeg_quality", f"must be in [1, 100], got {self.jpeg_quality}")
+        for name in self.channels:
+            require_choice(name, "channels", OPTIONAL_CHANNELS)
 
     def identity(self) -> dict:
-        """The keys that change decoded arrays (rgb as JPEG is other pixels); codec and clevel do not."""
-        return {"rgb": self.rgb, "jpeg_quality": int(self.jpeg_quality)}
+        """The keys that change decoded arrays (rgb as JPEG is other pixels) or which arrays a run
+        holds; codec and clevel do not."""
+        return {"rgb": self.rgb, "jpeg_quality": int(self.jpeg_quality), "channels": sorted(set(self.channels))}
 
 
 @dataclass
@@ -231,7 +236,7 @@ def shard_task(settings: Settings, shard_id: int, lock: dict | None = None) -> d
         writer = ShardWriter(store.location, shard_id, n_frames, camera.height, camera.width,
                              attrs={"seed": settings.seed}, codec=settings.storage.codec,
                              clevel=settings.storage.clevel, attempt=attempt, rgb=settings.storage.rgb,
-                             jpeg_quality=settings.storage.jpeg_quality)
+                             jpeg_quality=settings.storage.jpeg_quality, channels=settings.storage.channels)
         timings: dict = {}
         for scene_index in range(settings.run.scenes_per_shard):
             rng = derive_rng(settings.seed, "scene", shard_id, scene_index)

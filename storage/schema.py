@@ -37,7 +37,8 @@ FORMAT_VERSION = 2
 # What each version changed; a reader refuses other versions naming what differs (never misreads).
 FORMAT_CHANGES = {
     1: "xyz as float32 metres, rgb as raw bytes, no normal channel",
-    2: "xyz and normal stored as the BOP export's 16-bit values, rgb as JPEG (default), PNG or raw (storage.rgb)",
+    2: "xyz and normal stored as the BOP export's 16-bit values, rgb as JPEG (default), PNG or raw (storage.rgb), "
+       "optional channels (normal) only where storage.channels names them",
 }
 DEPTH_SCALE_MM = 0.1  # stored depth * 0.1 = millimetres (BOP PBR's depth_scale); max 6.5535 m
 MAX_DEPTH_M = 65535 * DEPTH_SCALE_MM / 1000.0
@@ -226,6 +227,8 @@ class Channel:
         encoding allows, in the field's unit (0: exact).
     codec : how its chunks are encoded at rest: ``blosc`` (``compressor()``), ``gt_image`` (lossless
         JPEG XL, ``gt_image_serializer()``) or ``rgb`` (as ``storage.rgb`` says, ``rgb_serializer()``).
+    optional : stored only when a run asks for it (``storage.channels``); a shard, a BOP scene and a
+        decoded ``Frame`` without it have no array, no folder and None for its field.
     to_store(value, FrameContext) / from_store(stored, FrameContext) : the frame's value -> the
         stored array, and back (None: stored as is).
     to_bop(stored, GtContext) / from_bop(coded, GtContext) : for ``coded`` files, the stored values
@@ -245,6 +248,7 @@ class Channel:
     from_bop: Optional[Callable] = None
     resolution: float = 0.0
     codec: str = "blosc"
+    optional: bool = False
 
 
 def depth_to_stored(depth_m: np.ndarray, source: str) -> np.ndarray:
@@ -393,7 +397,8 @@ FRAME_CHANNELS = (
             BopFiles("normal", "gt", "coded", 3), check="normal",
             to_store=lambda normal, context: encode_normal(normal),
             from_store=lambda coded, context: decode_normal(coded)[0], to_bop=lambda stored, gt: owned(stored, gt),
-            from_bop=lambda coded, gt: decode_normal(coded), resolution=1.01 / NORMAL_LEVELS, codec="gt_image"),
+            from_bop=lambda coded, gt: decode_normal(coded), resolution=1.01 / NORMAL_LEVELS, codec="gt_image",
+            optional=True),
     Channel("K", "K", ArraySpec("float64", (3, 3), "camera matrix, pixels", False)),
     Channel("T_w2c", "T_w2c", ArraySpec("float64", (4, 4), "world -> camera (OpenCV axes), metres", False)),
     Channel("scene_index", None, ArraySpec("int32", (), "scene of the shard this frame belongs to", False)),
@@ -403,6 +408,16 @@ CHANNELS = {channel.name: channel for channel in FRAME_CHANNELS}
 FRAME_ARRAYS = {channel.name: channel.spec for channel in FRAME_CHANNELS}
 IMAGE_CHANNELS = tuple(c for c in FRAME_CHANNELS if c.spec.per_frame_chunk)
 BOP_CHANNELS = tuple(c for c in FRAME_CHANNELS if c.bop is not None)
+OPTIONAL_CHANNELS = tuple(c.name for c in FRAME_CHANNELS if c.optional)
+
+
+def stored_channels(optional=()) -> tuple[Channel, ...]:
+    """The channels a shard holds, in table order: every required one and the ``optional`` names
+    asked for (``storage.channels``); refuses a name that is not an optional channel."""
+    unknown = sorted(set(optional) - set(OPTIONAL_CHANNELS))
+    if unknown:
+        raise ValueError(f"storage.channels: {unknown} not among the optional channels {list(OPTIONAL_CHANNELS)}")
+    return tuple(c for c in FRAME_CHANNELS if not c.optional or c.name in optional)
 
 INSTANCE_ARRAYS = {
     "frame": ArraySpec("int32", (), "frame index within the shard", False),

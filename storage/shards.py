@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import time
 import zlib
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -82,13 +82,16 @@ class ShardWriter:
     def __init__(self, location: Location, shard_id: int, n_frames: int, height: int, width: int,
                  attrs: dict[str, Any] | None = None, codec: str = schema.DEFAULT_CODEC,
                  clevel: int = schema.DEFAULT_CLEVEL, attempt: str | None = None, rgb: str = schema.DEFAULT_RGB,
-                 jpeg_quality: int = schema.DEFAULT_JPEG_QUALITY, normalisation: Mapping[int, dict] | None = None):
+                 jpeg_quality: int = schema.DEFAULT_JPEG_QUALITY, normalisation: Mapping[int, dict] | None = None,
+                 channels: Sequence[str] = ()):
         """``rgb``: how the rgb array is encoded (``schema.RGB_ENCODINGS``; jpeg at ``jpeg_quality``).
         ``normalisation``: target obj_id -> {"min", "size"} mm of the canonical bbox that codes its
-        xyz values (None: read from the run's objects store, as the BOP export does)."""
+        xyz values (None: read from the run's objects store, as the BOP export does). ``channels``:
+        the optional channels to store (``schema.OPTIONAL_CHANNELS``; ``storage.channels``)."""
         self.location, self.shard_id, self.n_frames = location, shard_id, n_frames
         self.height, self.width, self.codec, self.clevel = height, width, codec, clevel
         self.attempt = attempt
+        self.channels = schema.stored_channels(channels)
         self.normalisation: dict[int, dict] = {}
         self._given_normalisation = normalisation
         self.path = schema.shard_group(shard_id, attempt)
@@ -103,7 +106,7 @@ class ShardWriter:
         self.images = {}
         self.hashers = {}
         self.lossy = set()  # arrays whose decoded bytes differ from those written: hashed as read back
-        for channel in schema.IMAGE_CHANNELS:
+        for channel in (c for c in self.channels if c.spec.per_frame_chunk):
             shape = channel.spec.frame_shape(height, width)
             serializer = schema.rgb_serializer(rgb, jpeg_quality) if channel.codec == "rgb" else \
                 schema.gt_image_serializer() if channel.codec == "gt_image" else None
@@ -115,7 +118,7 @@ class ShardWriter:
             self.hashers[channel.name] = Checksum()
             if channel.codec == "rgb" and rgb == "jpeg":
                 self.lossy.add(channel.name)
-        self.small: dict[str, list] = {c.name: [] for c in schema.FRAME_CHANNELS if not c.spec.per_frame_chunk}
+        self.small: dict[str, list] = {c.name: [] for c in self.channels if not c.spec.per_frame_chunk}
         self.rows: dict[str, list] = {name: [] for name in schema.INSTANCE_ARRAYS}
         self.count = 0
         self.write_seconds = 0.0
@@ -126,13 +129,16 @@ class ShardWriter:
             raise ValueError(f"shard {self.shard_id}: more than the planned {self.n_frames} frames")
         if frame.shape != (self.height, self.width):
             raise ValueError(f"shard {self.shard_id}: frame of shape {frame.shape}, planned {(self.height, self.width)}")
-        missing = [c.name for c in schema.FRAME_CHANNELS if c.field is None and c.name not in keywords]
+        missing = [c.name for c in self.channels if c.field is None and c.name not in keywords]
         if missing:
             raise TypeError(f"ShardWriter.add needs the keyword(s) {missing} (channels that are not Frame fields)")
+        empty = [c.name for c in self.channels if c.field is not None and getattr(frame, c.field) is None]
+        if empty:
+            raise ValueError(f"shard {self.shard_id}: the frame has no {empty}, which this shard stores")
         start = time.perf_counter()
         context = schema.FrameContext(f"shard {self.shard_id} frame {self.count}", frame.instance,
                                       tuple(frame.instances), self._frame_normalisation(frame.instances))
-        for channel in schema.FRAME_CHANNELS:
+        for channel in self.channels:
             value = keywords[channel.name] if channel.field is None else getattr(frame, channel.field)
             if channel.to_store is not None:
                 value = channel.to_store(value, context)
@@ -183,7 +189,7 @@ class ShardWriter:
         record = {"shard_id": self.shard_id, "format_version": schema.FORMAT_VERSION, "n_frames": self.count,
                   "n_instances": len(self.rows["frame"]), "checksums": checksums, "seed": seed,
                   "bytes": self.location.size_of(self.path),
-                  "array_bytes": {c.name: self.location.size_of(f"{self.path}/{c.name}") for c in schema.FRAME_CHANNELS},
+                  "array_bytes": {c.name: self.location.size_of(f"{self.path}/{c.name}") for c in self.channels},
                   "timings": {**(timings or {}), "write": self.write_seconds}, **(extra or {})}
         self.location.remove(schema.shard_failure(self.shard_id))
         if self.attempt is None:
@@ -197,7 +203,9 @@ class ShardWriter:
 
 
 class ShardReader:
-    """Random access to the frames and GT of one committed shard."""
+    """Random access to the frames and GT of one committed shard. ``channels``: the
+    ``schema.FRAME_CHANNELS`` entries it holds (every required one and the optional ones its run
+    stored; its commit record's checksums name them)."""
 
     def __init__(self, location: Location, shard_id: int):
         commit = schema.shard_commit(shard_id)
@@ -214,7 +222,13 @@ class ShardReader:
         self.rgb, self.jpeg_quality = str(self.group.attrs["rgb"]), int(self.group.attrs["jpeg_quality"])
         self.normalisation = {int(k): v for k, v in self.group.attrs.get("xyz_normalisation", {}).items()}
         self.location = location
-        self._small = {c.name: self.group[c.name][...] for c in schema.FRAME_CHANNELS if not c.spec.per_frame_chunk}
+        self.channels = tuple(c for c in schema.FRAME_CHANNELS if c.name in self.record["checksums"])
+        lacking = [c.name for c in schema.stored_channels() if c not in self.channels]
+        if lacking:
+            raise ValueError(f"{location.url_of(commit)}: the commit record has no checksum of the required "
+                             f"channel(s) {lacking}")
+        self._images = tuple(c for c in self.channels if c.spec.per_frame_chunk)
+        self._small = {c.name: self.group[c.name][...] for c in self.channels if not c.spec.per_frame_chunk}
         self.instances = {name: self.group[f"instances/{name}"][...] for name in schema.INSTANCE_ARRAYS}
         self._rows_of_frame = np.searchsorted(self.instances["frame"], np.arange(self.n_frames + 1))
 
@@ -243,10 +257,10 @@ class ShardReader:
         return [InstanceGT(**{name: _row_value(self.instances[name][r]) for name in names}) for r in range(lo, hi)]
 
     def stored(self, index: int) -> dict[str, np.ndarray]:
-        """Frame ``index``'s channels as at rest (``schema.FRAME_CHANNELS``; depth in 0.1 mm)."""
+        """Frame ``index``'s stored channels (``self.channels``) as at rest (depth in 0.1 mm)."""
         if not 0 <= index < self.n_frames:
             raise IndexError(f"shard {self.shard_id} has {self.n_frames} frames, asked for {index}")
-        out = {c.name: self.group[c.name][index] for c in schema.IMAGE_CHANNELS}
+        out = {c.name: self.group[c.name][index] for c in self._images}
         out.update((name, values[index].copy()) for name, values in self._small.items())
         return out
 
@@ -255,7 +269,7 @@ class ShardReader:
         arrays are read ``block`` frames per zarr call (a sequential reader such as the export pays
         the per-call overhead once a block)."""
         for start in range(0, self.n_frames, block):
-            images = {c.name: self.group[c.name][start:start + block] for c in schema.IMAGE_CHANNELS
+            images = {c.name: self.group[c.name][start:start + block] for c in self._images
                       if c.name not in skip}
             for index in range(start, min(start + block, self.n_frames)):
                 out = {name: values[index - start] for name, values in images.items()}
@@ -263,12 +277,13 @@ class ShardReader:
                 yield out
 
     def decode(self, stored: dict[str, np.ndarray], index: int) -> Frame:
-        """The ``Frame`` of frame ``index`` from its stored channels (``stored``)."""
+        """The ``Frame`` of frame ``index`` from its stored channels (``stored``); the field of an optional
+        channel the shard does not hold is None."""
         gts = self.instance_gts(index)
         context = schema.FrameContext(f"shard {self.shard_id} frame {index}", stored["instance"], tuple(gts),
                                       self.normalisation)
-        fields = {c.field: stored[c.name] if c.from_store is None else c.from_store(stored[c.name], context)
-                  for c in schema.FRAME_CHANNELS if c.field is not None}
+        fields = {c.field: None if c.name not in stored else stored[c.name] if c.from_store is None
+                  else c.from_store(stored[c.name], context) for c in schema.FRAME_CHANNELS if c.field is not None}
         return Frame(**fields, instances=gts)
 
     def frame(self, index: int) -> Frame:

@@ -33,7 +33,8 @@ gt with no visible pixel.
 Normal maps: ``normal/{im}_{gt}.png`` is a 16-bit RGB PNG over the same crop as the xyz map; at
 the pixels the instance owns, channel c holds ``1 + round(65534 * (n_c + 1) / 2)`` for the unit
 face normal n of the triangle seen, in the camera frame (OpenCV axes) and turned towards the
-camera (``n . K^-1 [u, v, 1] <= 0``); 0 means no value. ``bop.xyz=false`` leaves out both maps.
+camera (``n . K^-1 [u, v, 1] <= 0``); 0 means no value. ``bop.xyz=false`` leaves out both maps;
+normal/ exists only for a run that stored normals (``storage.channels=[normal]``, an optional channel).
 
 Completion: a scene is written into ``DATASET/.partial/`` and renamed into the split folder
 when whole, with ``export_record.json`` written last inside it; a scene folder counts as done

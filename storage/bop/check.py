@@ -3,7 +3,9 @@
 Layout and names, JSON keys and types, models (PLY header types, models_info against the
 vertices, variants), every file of each ``storage.schema.BOP_CHANNELS`` channel by its channel's
 ``check`` (see ``CHECKS``), gt_info against the masks, and each gt's model at its pose against its
-masks, depth and coded maps. The geometry is computed by ``factory.bop_checks``; this module
+masks, depth and coded maps. Coded maps (xyz/, normal/) are extras: a scene has them or not, but
+one that has the folder, or a dataset whose ``export.json`` lists it, has a map for every gt with
+visible pixels. The geometry is computed by ``factory.bop_checks``; this module
 reads the files and turns its numbers into ``Violation``s.
 """
 import json
@@ -18,8 +20,8 @@ from factory.config import require
 from factory.objects.model import diameter
 from factory.raycast import RayScene
 from storage import schema
-from storage.bop.layout import (DEFAULT_SPLIT, MODELS_DIR, MODELS_INFO, SCENE_FILES, SCENE_RE, VARIANTS_JSON,
-                                XYZ_NORMALISATION, bop_file_name, bop_obj_id, depth_name, find_rgb, mask_name, rgb_name)
+from storage.bop.layout import (DEFAULT_SPLIT, EXPORT_JSON, MODELS_DIR, MODELS_INFO, SCENE_FILES, SCENE_RE,
+                                VARIANTS_JSON, XYZ_NORMALISATION, bop_file_name, bop_obj_id, depth_name, find_rgb, mask_name, rgb_name)
 from storage.bop.reader import PLY_CLASSIC_TYPES, ply_header, read_ply_mesh
 from storage.images import decode_image
 
@@ -113,6 +115,8 @@ class _Checker:
         self.model_ids: set = set()
         self.bases: Dict[int, int] = {}  # bop id -> base obj id (variants.json)
         self.normalisation: Dict[int, dict] = {}
+        self.listed: set = set()  # folders export.json says every scene has
+        self.claimed: set = set()  # coded folders the scene being checked has (or export.json lists)
 
     def fail(self, where: str, path, check: str, message: str) -> None:
         rel = str(path.relative_to(self.root)) if isinstance(path, Path) and path.is_relative_to(self.root) else str(path)
@@ -128,6 +132,7 @@ class _Checker:
                 self.fail("dataset", self.root, "layout", "no such folder")
                 return self.report
             self.check_camera()
+            self.check_export_json()
             self.check_models()
             self.check_split()
         except _Stop:
@@ -143,6 +148,18 @@ class _Checker:
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             self.fail(where, path, "json", f"invalid JSON ({exc})")
             return None
+
+    def check_export_json(self) -> None:
+        """A poseforge export's ``export.json``, if there is one: the folders it lists must be in every scene."""
+        path = self.root / EXPORT_JSON
+        record = self.load_json("dataset", path) if path.is_file() else None
+        if record is None:
+            return
+        folders = record.get("options", {}).get("folders") if isinstance(record, dict) else None
+        if not (isinstance(folders, list) and all(isinstance(f, str) for f in folders)):
+            self.fail("dataset", path, "json", "options.folders must be a list of folder names")
+            return
+        self.listed = set(folders)
 
     def check_camera(self) -> None:
         path = self.root / "camera.json"
@@ -328,6 +345,8 @@ class _Checker:
         if infos is not None and set(infos) != set(gts):
             self.fail(where, folder / "scene_gt_info.json", "json", "image ids differ from scene_gt.json's")
         expected = {c.bop.folder: set() for c in schema.BOP_CHANNELS}
+        self.claimed = {c.bop.folder for c in schema.BOP_CHANNELS if c.bop.content == "coded"
+                        and (c.bop.folder in self.listed or (folder / c.bop.folder).is_dir())}
         im_ids = sorted(int(k) for k in gts if k.isdigit())
         for n, im_id in enumerate(im_ids):
             key = str(im_id)
@@ -467,9 +486,13 @@ class _Checker:
         if info is not None:
             self.check_info(where, info_path, folder, im_id, gt_id, info, full, seen, depth, shape)
         coded = {}
+        visible = info is not None and _ints(info.get("bbox_visib"), 4) and info["bbox_visib"][2] >= 0
         for channel in schema.BOP_CHANNELS:
             if channel.bop.content == "coded":
                 path = folder / bop_file_name(channel, im_id, gt_id)
+                if visible and channel.bop.folder in self.claimed and not path.is_file():
+                    self.fail(where, path, "layout", f"missing (the scene has {channel.bop.folder}/ maps: one for "
+                                                     f"every gt with visible pixels)")
                 coded[channel.name] = path, self.check_coded(where, channel, path, info, seen)
         if not (self.geometry and pose_ok and full is not None and seen is not None and gt["obj_id"] in self.models):
             return

@@ -51,16 +51,18 @@ class BopExportConfig:
         require_choice(self.rgb_format, "rgb_format", ["jpg", "png"])
         require(1 <= self.jpeg_quality <= 100, "jpeg_quality", f"must be in [1, 100], got {self.jpeg_quality}")
 
-    def channels(self) -> List[schema.Channel]:
-        """The channels written as files: every ``schema.BOP_CHANNELS`` entry, the coded maps
-        (xyz/, normal/) only with ``xyz``."""
-        return [c for c in schema.BOP_CHANNELS if self.xyz or c.bop.content != "coded"]
+    def channels(self, stored: Sequence[str]) -> List[schema.Channel]:
+        """The channels written as files from a run whose shards hold the channels named ``stored``:
+        each ``schema.BOP_CHANNELS`` entry stored, the coded maps (xyz/, normal/) only with ``xyz``."""
+        return [c for c in schema.BOP_CHANNELS if c.name in stored and (self.xyz or c.bop.content != "coded")]
 
-    def identity(self) -> dict:
-        """The options a dataset is made with (``export.json``); a re-export must use the same
-        (including the folders written, so a scene written before a channel existed is not mixed in)."""
+    def identity(self, stored: Sequence[str]) -> dict:
+        """The options a dataset is made with (``export.json``) from a run storing ``stored``; a
+        re-export must use the same (including the folders written, so a scene written before a
+        channel existed, or from a run without an optional channel, is not mixed in)."""
         return {"split": self.split, "rgb_format": self.rgb_format, "jpeg_quality": int(self.jpeg_quality),
-                "xyz": bool(self.xyz), "coco": bool(self.coco), "folders": [c.bop.folder for c in self.channels()]}
+                "xyz": bool(self.xyz), "coco": bool(self.coco),
+                "folders": [c.bop.folder for c in self.channels(stored)]}
 
 
 def scene_done(folder: Path, shard_record: dict) -> bool:
@@ -113,7 +115,7 @@ def export_shard(root: Path, reader, config: BopExportConfig, *, dataset_name: s
     """Write the committed shard of ``reader`` (a ``storage.shards.ShardReader``) as scene folder
     ``split/<shard_id:06d>`` of the BOP dataset at ``root``; returns its export record.
 
-    Every channel of ``schema.BOP_CHANNELS`` is written: per-image files from the stored arrays
+    Every channel of ``schema.BOP_CHANNELS`` the shard holds is written: per-image files from the stored arrays
     (depth is the stored uint16 as is: 0.1 mm steps = BOP's PBR depth_scale; rgb stored as JPEG at
     the export's quality is copied, see ``copies_rgb``), gt masks from the stored bit planes, coded
     files (xyz/, normal/) from the stored 16-bit values on the gt's pixels; gt_info is the store's
@@ -126,7 +128,8 @@ def export_shard(root: Path, reader, config: BopExportConfig, *, dataset_name: s
     if config.xyz and normalisation is None:
         raise ValueError("export_shard: config.xyz needs the models' xyz normalisation (write the models first)")
     work = root / PARTIAL_DIR / f"{config.split}-{shard_id:06d}-{uuid.uuid4().hex[:12]}"
-    channels = config.channels()
+    stored = [c.name for c in reader.channels]
+    channels = config.channels(stored)
     for channel in channels:
         (work / channel.bop.folder).mkdir(parents=True, exist_ok=True)
     per_image = [c for c in channels if c.bop.per == "image"]
@@ -183,7 +186,7 @@ def export_shard(root: Path, reader, config: BopExportConfig, *, dataset_name: s
         (work / "scene_gt_coco.json").write_text(json.dumps(coco))
     record = {"format": "poseforge-bop-scene", "format_version": 1, "shard_id": shard_id,
               "checksums": reader.record["checksums"], "n_images": len(reader), "n_gt": n_gt,
-              "options": config.identity(), "obj_ids": sorted(used),
+              "options": config.identity(stored), "obj_ids": sorted(used),
               "scene_index": [reader.scene_index(i) for i in range(len(reader))],
               "view_index": [reader.view_index(i) for i in range(len(reader))]}
     write_bop_json(work / EXPORT_RECORD, record)
@@ -266,44 +269,61 @@ def utc_date(text: str) -> str:
 @dataclass
 class ExportPlan:
     """What an export run does: shards to write, shards already exported, shards left out and why,
-    and the models the scenes to write need."""
+    the models the scenes to write need, and the channels the run's shards hold (None: no shard
+    is committed yet)."""
 
     todo: List[int]
     done: List[int]
     left: Dict[int, str]
     models: List[ModelEntry]
     frames: int = 0
+    channels: Optional[List[str]] = None
 
 
 def plan_export(store, root: Path, config: BopExportConfig) -> ExportPlan:
     """Committed shards without a complete scene folder are to do; failed and pending shards are
-    left out (with the failure's reason). ``store``: a ``storage.runstore.RunStore``."""
-    todo, done, left, pairs, frames = [], [], {}, set(), 0
+    left out (with the failure's reason). ``store``: a ``storage.runstore.RunStore``. Every shard
+    of a run holds the same channels (``storage.channels`` is part of its identity); a shard to do
+    that holds others is refused."""
+    todo, done, left, pairs, frames, channels = [], [], {}, set(), 0, None
     for state in store.shard_states():
         if state.state != "committed":
             left[state.shard_id] = ("failed: " + str(state.record.get("error", "")) if state.state == "failed"
                                     else "pending (not committed yet)")
             continue
-        if scene_done(scene_dir(root, config.split, state.shard_id), state.record):
+        is_done = scene_done(scene_dir(root, config.split, state.shard_id), state.record)
+        if is_done and channels is not None:
             done.append(state.shard_id)
             continue
         reader = ShardReader(store.location, state.shard_id)
+        held = [c.name for c in reader.channels]
+        if channels is not None and held != channels:
+            raise ValueError(f"{store.url}: shard {state.shard_id} holds the channels {held}, the run's first "
+                             f"committed shard {channels}; a run stores one set of channels")
+        channels = held
+        if is_done:
+            done.append(state.shard_id)
+            continue
         pairs |= target_models(reader)
         frames += len(reader)
         todo.append(state.shard_id)
     names = {obj_id: StoredObject(store.location, obj_id).model.name for obj_id in {o for o, _ in pairs}}
     models = [model_entry(o, v, names[o]) for o, v in sorted(pairs)]
-    return ExportPlan(todo, done, left, models, frames)
+    return ExportPlan(todo, done, left, models, frames, channels)
 
 
 def prepare_dataset(store, root: Path, config: BopExportConfig, plan: ExportPlan) -> Optional[Dict[int, dict]]:
     """Before any scene: ``export.json`` (checked against an earlier export), ``camera.json`` (from
     the first shard to export, if there is none yet) and the models the plan needs. Returns the
-    xyz normalisation (base obj_id -> {"min", "size"} mm) or None without xyz maps."""
+    xyz normalisation (base obj_id -> {"min", "size"} mm) or None without xyz maps (or without a
+    committed shard: nothing is written then, as the channels to export are not known yet)."""
     root = Path(root)
+    if plan.channels is None:
+        return None
     manifest = store.manifest()
     check_or_write_export_json(root, {"format": "poseforge-bop", "format_version": 1, "run": store.url,
-                                      "run_config_hash": manifest["config_hash"], "options": config.identity()})
+                                      "run_config_hash": manifest["config_hash"],
+                                      "options": config.identity(plan.channels)})
     if plan.todo and not (root / "camera.json").is_file():
         reader = ShardReader(store.location, plan.todo[0])
         write_camera(root, reader.stored(0)["K"], reader.width, reader.height)

@@ -59,7 +59,7 @@ class BopDataset:
 
     Frames are rebuilt from the files: rgb, depth (z, metres), amodal and visible masks as bit
     planes (instance k = gt index k - 1 of the image), canonical xyz from ``xyz/`` where the
-    dataset has it (zeros otherwise), K and T_w2c (identity when scene_camera has no
+    dataset has it (zeros otherwise), normals from ``normal/`` (None without that folder), K and T_w2c (identity when scene_camera has no
     cam_R_w2c). With ``models/variants.json`` (a poseforge export), an instance of a variant
     obj_id reports its base obj_id and variant id, and ``objects`` holds the base objects; other
     datasets have each obj_id as its own rigid model (variant -1).
@@ -180,7 +180,8 @@ class BopDataset:
 
     def frame(self, index: int) -> Frame:
         """Image ``index`` as a ``Frame``: each channel of ``schema.BOP_CHANNELS`` from its files
-        (zeros where the dataset has none), the instance map from the coded files' owned pixels
+        (zeros where the dataset has none; None for an optional channel whose folder the scene
+        lacks), the instance map from the coded files' owned pixels
         (else the visible masks, first gt first), K and T_w2c from scene_camera.json."""
         scene_id, im_id, scene = self._locate(index)
         folder = self.scene_path(scene_id)
@@ -198,6 +199,8 @@ class BopDataset:
                 bits = fields[channel.field] = np.zeros((height, width), np.uint64)
                 for gt_id, g in enumerate(gts):
                     set_bit_plane(bits, g.instance_id, read_image(folder / bop_file_name(channel, im_id, gt_id)) > 0)
+            elif channel.bop.content == "coded" and channel.optional and not (folder / channel.bop.folder).is_dir():
+                fields[channel.field] = None
             elif channel.bop.content == "coded":
                 values = fields[channel.field] = np.zeros((height, width, channel.bop.channels), np.float32)
                 for gt_id, g in enumerate(gts):

@@ -12,6 +12,7 @@ from scipy.spatial.transform import Rotation
 
 from factory.objects.model import ObjectModel
 from factory.render import Light, RenderConfig, SceneRenderer, Surface
+from storage import schema
 from storage.location import Location
 from storage.objects_store import write_canonical, write_variant_chunk
 from storage.runstore import RunStore
@@ -56,6 +57,7 @@ class BuiltRun:
     models: dict  # obj_id -> canonical ObjectModel
     variants: dict  # (obj_id, variant_id) -> (V, 3) vertices
     frames: dict  # shard_id -> list of Frame as written
+    channels: tuple  # the optional channels its shards store
 
 
 def object_set(household) -> tuple[dict, dict]:
@@ -94,9 +96,11 @@ def render_shard(models, variants, shard_id: int) -> list:
     return frames
 
 
-def build_run(root, household, *, committed=(0, 1), failed=(), n_shards=None) -> BuiltRun:
+def build_run(root, household, *, committed=(0, 1), failed=(), n_shards=None,
+              channels=schema.OPTIONAL_CHANNELS) -> BuiltRun:
     """A run directory at ``root`` with shards ``committed`` written and committed, ``failed``
-    recorded as failed, and a plan of ``n_shards`` (default: all of them)."""
+    recorded as failed, and a plan of ``n_shards`` (default: all of them); its shards store the
+    optional ``channels`` (default: all, so every consumer of the table is exercised)."""
     url = str(root)
     location = Location(url)
     models, variants = object_set(household)
@@ -106,7 +110,7 @@ def build_run(root, household, *, committed=(0, 1), failed=(), n_shards=None) ->
         n_variants = 2 if obj_id == DEFORMED else 0
         write_canonical(location, model, model.vertices, n_variants=n_variants, chunk=2)
     write_variant_chunk(location, DEFORMED, 0, np.stack([variants[(DEFORMED, 0)], variants[(DEFORMED, 1)]]), [{}, {}])
-    built = BuiltRun(url, models, variants, {})
+    built = BuiltRun(url, models, variants, {}, tuple(channels))
     for shard_id in committed:
         add_shard(built, shard_id)
     for shard_id in failed:
@@ -117,7 +121,7 @@ def build_run(root, household, *, committed=(0, 1), failed=(), n_shards=None) ->
 def add_shard(built: BuiltRun, shard_id: int) -> None:
     """Render and commit shard ``shard_id`` of ``built`` (the generator finishing one more shard)."""
     rendered = render_shard(built.models, built.variants, shard_id)
-    writer = ShardWriter(Location(built.url), shard_id, len(rendered), HEIGHT, WIDTH)
+    writer = ShardWriter(Location(built.url), shard_id, len(rendered), HEIGHT, WIDTH, channels=built.channels)
     for scene_index, view, frame in rendered:
         writer.add(frame, scene_index=scene_index, view_index=view)
     writer.commit(seed=0)

@@ -1,6 +1,7 @@
 """The frame-channel table: every channel reaches the writer, the reader, the export, the BOP
 reader and the checker (adding one to ``schema.FRAME_CHANNELS`` without its kernels fails here)."""
 import dataclasses
+import shutil
 
 import numpy as np
 import pytest
@@ -22,14 +23,28 @@ def run(tmp_path_factory, household):
 
 
 @pytest.fixture(scope="module")
-def exported(run, tmp_path_factory):
-    root = tmp_path_factory.mktemp("bop") / "ds"
+def run_without(tmp_path_factory, household):
+    """The same run storing no optional channel (the default ``storage.channels``)."""
+    return build_run(tmp_path_factory.mktemp("run_without"), household, committed=(0,), channels=())
+
+
+def export_run(run, root):
     config = bop.BopExportConfig(rgb_format="png")
     store = RunStore(run.url)
     plan = bop.plan_export(store, root, config)
     bop.prepare_dataset(store, root, config, plan)
     bop.export_shard_from(run.url, root, 0, config, dataset_name="t", date="")
     return root
+
+
+@pytest.fixture(scope="module")
+def exported(run, tmp_path_factory):
+    return export_run(run, tmp_path_factory.mktemp("bop") / "ds")
+
+
+@pytest.fixture(scope="module")
+def exported_without(run_without, tmp_path_factory):
+    return export_run(run_without, tmp_path_factory.mktemp("bop_without") / "ds")
 
 
 def close(channel, back, value, reader):
@@ -110,8 +125,6 @@ def test_every_bop_channel_is_exported_and_read_back(run, exported):
 def test_the_checker_verifies_every_bop_channel(exported, tmp_path, channel):
     """A file of the channel replaced by one of the wrong size is a violation of its image (naming the
     file itself, or for the rgb, whose size is the image's, the files that disagree with it)."""
-    import shutil
-
     root = tmp_path / "ds"
     shutil.copytree(exported, root)
     scene = root / "train_pbr" / "000000"
@@ -124,3 +137,52 @@ def test_the_checker_verifies_every_bop_channel(exported, tmp_path, channel):
     assert report.violations and all(v.where.startswith(image) for v in report.violations), \
         "\n".join(map(str, report.violations))
     assert channel.bop.content == "rgb" or any(v.path == rel for v in report.violations)
+
+
+OPTIONAL_BOP = [c for c in schema.BOP_CHANNELS if c.optional]
+
+
+def test_the_table_has_an_optional_bop_channel():
+    assert OPTIONAL_BOP and all(c.name in schema.OPTIONAL_CHANNELS for c in OPTIONAL_BOP)
+    assert [c.name for c in schema.stored_channels()] == [c.name for c in schema.FRAME_CHANNELS if not c.optional]
+
+
+def test_a_run_without_the_optional_channels(run, run_without, exported, exported_without):
+    """Its shards, frames and export hold the required channels only (the optional fields are None,
+    their folders absent, export.json lists the folders written); the rest equals the run with them."""
+    reader, full = ShardReader(Location(run_without.url), 0), ShardReader(Location(run.url), 0)
+    assert [c.name for c in reader.channels] == [c.name for c in schema.stored_channels()]
+    assert [c.name for c in full.channels] == [c.name for c in schema.FRAME_CHANNELS]
+    assert {k: v for k, v in full.record["checksums"].items() if k in reader.record["checksums"]} == \
+        reader.record["checksums"]
+    for channel in (c for c in schema.FRAME_CHANNELS if c.optional):
+        assert getattr(reader.frame(0), channel.field) is None and getattr(full.frame(0), channel.field) is not None
+    for channel in OPTIONAL_BOP:
+        assert not (exported_without / "train_pbr/000000" / channel.bop.folder).exists()
+        assert (exported / "train_pbr/000000" / channel.bop.folder).is_dir()
+        assert getattr(bop.open_bop(exported_without).frame(0), channel.field) is None
+    listed = bop.read_json(exported_without / bop.EXPORT_JSON)["options"]["folders"]
+    assert sorted(listed) == sorted(c.bop.folder for c in schema.BOP_CHANNELS if not c.optional)
+    for root in (exported, exported_without):
+        report = bop.check_bop(root)
+        assert report.ok and report.n_geometry, "\n".join(map(str, report.violations))
+
+
+@pytest.mark.parametrize("channel", OPTIONAL_BOP, ids=lambda c: c.name)
+def test_a_dataset_claiming_an_optional_channel_has_all_its_files(exported, exported_without, tmp_path, channel):
+    """A map of the optional channel deleted from a scene that has its folder, or its folder missing
+    from a dataset whose export.json lists it, is a violation naming the file."""
+    root = tmp_path / "with"
+    shutil.copytree(exported, root)
+    path = sorted((root / "train_pbr/000000" / channel.bop.folder).iterdir())[0]
+    path.unlink()
+    report = bop.check_bop(root)
+    assert [(v.path, v.check) for v in report.violations] == [(str(path.relative_to(root)), "layout")]
+    root = tmp_path / "listed"
+    shutil.copytree(exported_without, root)
+    record = bop.read_json(root / bop.EXPORT_JSON)
+    record["options"]["folders"].append(channel.bop.folder)
+    (root / bop.EXPORT_JSON).write_text(bop.bop_json_text(record))
+    report = bop.check_bop(root)
+    assert report.violations and all(v.path.startswith(f"train_pbr/000000/{channel.bop.folder}/")
+                                     and v.check == "layout" for v in report.violations)

@@ -10,8 +10,9 @@ from storage.shards import (ShardReader, ShardWriter, format_megabytes, megabyte
 from tests.storage.synthetic_frames import NORMALISATION, random_frame
 
 
-def write_shard(location, shard_id, frames, commit=True, rgb="png"):
-    writer = ShardWriter(location, shard_id, len(frames), *frames[0].shape, normalisation=NORMALISATION, rgb=rgb)
+def write_shard(location, shard_id, frames, commit=True, rgb="png", channels=schema.OPTIONAL_CHANNELS):
+    writer = ShardWriter(location, shard_id, len(frames), *frames[0].shape, normalisation=NORMALISATION, rgb=rgb,
+                         channels=channels)
     for i, frame in enumerate(frames):
         writer.add(frame, scene_index=i // 2, view_index=i % 2)
     return writer.commit(seed=7) if commit else None
@@ -150,3 +151,29 @@ def test_megabytes_per_frame_per_array_from_commit_records(tmp_path):
     assert sampled_megabytes_per_frame(location, [0, 1, 2]) == per_array
     assert sampled_megabytes_per_frame(location, [0, 1, 2], most=1) == megabytes_per_frame(records[:1])
     assert format_megabytes({"xyz": 0.5, "rgb": 0.25, "K": 1e-5}) == "0.75 MB: xyz 0.500, rgb 0.250"
+
+
+def test_optional_channels_are_stored_only_when_asked(tmp_path):
+    """Without ``channels`` a shard holds the required channels only: no array, no checksum, no bytes,
+    and the decoded frame's field is None; asking for a name that is not optional is refused by name."""
+    rng = np.random.default_rng(9)
+    frames = [random_frame(rng) for _ in range(2)]
+    location = Location(str(tmp_path))
+    record = write_shard(location, 0, frames, channels=())
+    required = {c.name for c in schema.FRAME_CHANNELS if not c.optional}
+    assert schema.OPTIONAL_CHANNELS and set(record["checksums"]) == required | {f"instances/{n}" for n in
+                                                                                 schema.INSTANCE_ARRAYS}
+    assert set(record["array_bytes"]) == required
+    group = zarr.open_group(str(tmp_path / schema.shard_group(0)), mode="r")
+    reader = ShardReader(location, 0)
+    assert {c.name for c in reader.channels} == required and reader.checksums() == record["checksums"]
+    for name in schema.OPTIONAL_CHANNELS:
+        assert name not in group and getattr(reader.frame(1), schema.CHANNELS[name].field) is None
+    assert np.array_equal(reader.frame(1).instance, frames[1].instance)
+    with pytest.raises(ValueError, match=r"storage.channels: \['rgb'\] not among the optional channels"):
+        ShardWriter(location, 1, 1, 24, 32, channels=("rgb",))
+    without = random_frame(rng)
+    without.normal = None
+    writer = ShardWriter(location, 1, 1, 24, 32, normalisation=NORMALISATION, channels=("normal",))
+    with pytest.raises(ValueError, match=r"has no \['normal'\], which this shard stores"):
+        writer.add(without, scene_index=0, view_index=0)
