@@ -528,7 +528,10 @@ def accuracy_plots(samples: dict, outlier_mm: float) -> np.ndarray:
 
     def inliers(chunks):
         d = np.concatenate(chunks) if chunks else np.zeros(0)
-        return d[np.abs(d) <= outlier_mm]
+        return np.round(d[np.abs(d) <= outlier_mm], 6)
+
+    # values rounded to 1e-6: box_plot's whiskers come out empty for values a few ulps apart
+    # (two frames at the same distance from their mean), e.g. [0.12486100353857112, 0.12486100353857109]
 
     rows = []
     if samples["depth_object"]:
@@ -536,7 +539,7 @@ def accuracy_plots(samples: dict, outlier_mm: float) -> np.ndarray:
                              title="captured - rendered depth per object", ylabel="mm"))
         rows.append(box_plot({f"view {k}": inliers(v) for k, v in samples["depth_view"].items()},
                              title="captured - rendered depth per view", ylabel="mm"))
-    errors = {name: np.asarray(samples[name], float).reshape(-1, 2) for name in ("detection", "removal", "truth")}
+    errors = {name: np.round(np.asarray(samples[name], float).reshape(-1, 2), 6) for name in ("detection", "removal", "truth")}
     rows.append(box_plot({f"{n} mm": e[:, 0] for n, e in errors.items()}, title="translation errors", ylabel="mm"))
     rows.append(box_plot({f"{n} deg": e[:, 1] for n, e in errors.items()}, title="rotation errors", ylabel="deg"))
     return stack_rows(rows)

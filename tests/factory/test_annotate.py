@@ -223,3 +223,12 @@ def test_a_scene_fixture_annotates_each_of_its_objects_and_names_repeats():
     for T_base_cam, T_cam_obj in zip(cams, result.T_cam_obj):
         for key, T_frame_obj in zip(("6#0", "6#1"), placed):
             assert pose_error(np.linalg.inv(T_base_cam) @ T_BASE_FRAME @ T_frame_obj, T_cam_obj[key])[0] < 0.5
+
+
+def test_accuracy_plots_take_errors_a_few_ulps_apart():
+    from factory.annotate import accuracy_plots
+
+    samples = {"depth_object": {"6": [np.array([1.0, 2.0, 70.0])]}, "depth_view": {"0": [np.array([1.0, 2.0])]},
+               "detection": [(0.12486100353857112, 0.1), (0.12486100353857109, 0.1)], "removal": [(0.3, 0.2)], "truth": []}
+    image = accuracy_plots(samples, 50.0)
+    assert image.ndim == 3 and image.shape[2] == 3 and image.shape[0] > 1000
