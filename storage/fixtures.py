@@ -150,27 +150,28 @@ def read_fixture(folder: str | Path) -> dict:
         objects = record["objects"]
         keys = {str(o["obj_id"]) for o in objects} | {f"{o['obj_id']}#{k}" for k, o in enumerate(objects)}
         for o in objects:
-            _matrix(o["T_frame_obj"], f"{path}: objects[{o.get('name')}].T_frame_obj")
+            rigid_matrix(o["T_frame_obj"], f"{path}: objects[{o.get('name')}].T_frame_obj")
         if not record["tags"]:
             raise ConfigError("fixtures", f"{path}: no tags")
         for k, tag in enumerate(record["tags"]):
             where = f"{path}: tags[{k}]"
             if not (isinstance(tag["id"], int) and float(tag["size_mm"]) > 0):
                 raise ConfigError("fixtures", f"{where}: needs an integer 'id' and a positive 'size_mm'")
-            _matrix(tag["T_frame_tag"], f"{where}.T_frame_tag")
+            rigid_matrix(tag["T_frame_tag"], f"{where}.T_frame_tag")
             for key, T in tag["T_tag_obj"].items():
                 if key not in keys:
                     raise ConfigError("fixtures", f"{where}.T_tag_obj: key '{key}' names no object of the fixture")
-                _matrix(T, f"{where}.T_tag_obj[{key}]")
+                rigid_matrix(T, f"{where}.T_tag_obj[{key}]")
     except (KeyError, TypeError, ValueError) as exc:
         raise ConfigError("fixtures", f"{path}: malformed ({type(exc).__name__}: {exc})") from None
     return record
 
 
-def _matrix(value, where: str) -> np.ndarray:
+def rigid_matrix(value, where: str, key: str = "fixtures") -> np.ndarray:
+    """(4, 4) float64 of a JSON 4 x 4 rigid transform; ConfigError(``key``) naming ``where`` otherwise."""
     T = np.asarray(value, np.float64)
     if T.shape != (4, 4) or not np.allclose(T[3], [0, 0, 0, 1]) or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6):
-        raise ConfigError("fixtures", f"{where}: not a 4 x 4 rigid transform")
+        raise ConfigError(key, f"{where}: not a 4 x 4 rigid transform")
     return T
 
 

@@ -30,6 +30,7 @@ import numpy as np
 
 from factory.annotate import PHASES, undistort
 from factory.config import ConfigError
+from storage.fixtures import rigid_matrix
 from storage.images import encode_image, read_image
 from storage.location import write_atomic
 
@@ -84,10 +85,7 @@ def _camera(entry, where: str) -> CameraInfo:
 
 
 def _matrix(value, where: str) -> np.ndarray:
-    T = np.asarray(value, np.float64)
-    if T.shape != (4, 4) or not np.allclose(T[3], [0, 0, 0, 1]) or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6):
-        _fail(f"{where}: not a 4 x 4 rigid transform")
-    return T
+    return rigid_matrix(value, where, "recording")
 
 
 @dataclass
