@@ -112,7 +112,7 @@ PAIR_BLOCK = 1 << 19  # point or cell pairs per vectorised step (~40 MB of tempo
 MAX_CELL_PAIRS = 1 << 23  # bound on the cell pairs one refinement step may keep (64 children pairs each)
 LEAF_POINTS = 16  # refinement stops once every cell left in a pair holds at most this many points
 EXACT_WORK = 1 << 26  # cell and point pairs examined before pairs within DIAMETER_RTOL of the best are dropped
-DIAMETER_RTOL = 1e-12  # the diameter's relative error bound once EXACT_WORK is spent (float ties on symmetric shapes)
+DIAMETER_RTOL = 1e-6  # the diameter's relative error bound once EXACT_WORK is spent (near-ties of dense round shapes)
 REACH_SLACK = 2e-15  # relative rounding allowance of the reach bound (a few ulps of three roundings)
 
 
@@ -202,10 +202,10 @@ def diameter(vertices: np.ndarray) -> float:
     level are compared point by point in blocks of ``PAIR_BLOCK``. The result is the distance of
     an actual vertex pair computed as ``pdist`` does, and it is ``pdist(vertices).max()`` to the
     bit unless the search examines more than ``EXACT_WORK`` pairs: then pairs within a relative
-    ``DIAMETER_RTOL`` (1e-12) of the best are no longer refined, so a dense, exactly symmetric
-    shape (a million points of a sphere, whose diameter thousands of pairs attain up to rounding)
-    costs seconds, not hours, and is off by at most 1e-12 relative. Memory is O(V) plus
-    fixed-size blocks: about 100 bytes a point.
+    ``DIAMETER_RTOL`` (1e-6, 0.1 um on a 10 cm object) of the best are no longer refined, so a
+    dense round shape (a million points on a sphere, where countless pairs come within a cell's
+    size of the diameter) costs seconds, not hours, and is short by at most 1e-6 relative.
+    Memory is O(V) plus fixed-size blocks: about 100 bytes a point.
     """
     points = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     if len(points) < 2:

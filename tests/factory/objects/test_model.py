@@ -43,7 +43,7 @@ def test_diameter_of_a_household_mesh_is_the_hull_brute_force(household):
 def test_diameter_of_a_dense_symmetric_scan_is_exact_in_bounded_memory(rng):
     """A noisy can of 600 k points and its mirror image through the origin: the diameter is
     twice the largest radius (attained by every mirrored pair, the worst case for pruning;
-    exact to DIAMETER_RTOL), reached in memory linear in the points (the pairwise block of old
+    within DIAMETER_RTOL), reached in memory linear in the points (the pairwise block of old
     asked for 15 GB)."""
     side = rng.uniform(-0.06, 0.06, size=300_000)
     angle = rng.uniform(0, 2 * np.pi, size=300_000)
@@ -56,7 +56,8 @@ def test_diameter_of_a_dense_symmetric_scan_is_exact_in_bounded_memory(rng):
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
-    assert np.isclose(d, 2 * np.linalg.norm(half, axis=1).max(), rtol=DIAMETER_RTOL, atol=0)
+    truth = 2 * np.linalg.norm(half, axis=1).max()
+    assert truth * (1 - DIAMETER_RTOL) <= d <= truth * (1 + 1e-15)  # short by at most the stated bound
     assert peak < 200 * len(points) + 64 * 2**20, peak  # about 200 bytes a point plus fixed blocks
 
 
