@@ -308,34 +308,50 @@ def instance_normalisation(context: FrameContext) -> tuple[np.ndarray, np.ndarra
 
 
 def _owned(context: FrameContext) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(owner (H, W) bool: pixels of a target with a normalisation, their instance ids (N,), and
-    per instance id the normalisation's min and size (K, 3) mm)."""
+    """(pixels (N,) int: flat indices, in raster order, of the pixels of targets with a normalisation;
+    their instance ids (N,); per instance id the normalisation's min and size (K, 3) mm)."""
     lo, size, has = instance_normalisation(context)
-    instance = context.instance
-    owner = has[np.minimum(instance, len(has) - 1)] & (instance < len(has))
-    return owner, instance[owner], lo, size
+    flat = context.instance.ravel()
+    lookup = np.zeros(max(len(has), int(flat.max(initial=0)) + 1), bool)
+    lookup[:len(has)] = has
+    pixels = np.flatnonzero(lookup[flat])
+    return pixels, flat[pixels], lo, size
+
+
+def _rows(image: np.ndarray) -> np.ndarray:
+    """An (H, W, C) C-contiguous image's pixels as (H * W,) items of C values (a void view: one 1-D
+    take or put moves whole pixels, several times faster than a 2-D fancy index)."""
+    return image.reshape(-1, image.shape[-1]).view(f"V{image.shape[-1] * image.itemsize}")[:, 0]
 
 
 def xyz_to_store(xyz_m: np.ndarray, context: FrameContext) -> np.ndarray:
     """A frame's (H, W, 3) float xyz map -> the export's 16-bit values (``encode_xyz``) at every pixel
-    of a target, by its object's normalisation; refuses coordinates the format cannot hold."""
-    owner, index, lo, size = _owned(context)
-    if xyz_m[~owner].any():
-        stray = xyz_m.any(axis=-1) & ~owner
+    of a target, by its object's normalisation; refuses coordinates the format cannot hold. Works on
+    the owned pixels only (gathered once, coded in place, scattered once)."""
+    pixels, index, lo, size = _owned(context)
+    values = np.take(xyz_m.reshape(-1, 3), pixels, axis=0)
+    if np.count_nonzero(values) != np.count_nonzero(xyz_m):
+        stray = xyz_m.any(axis=-1)
+        stray.ravel()[pixels] = False
         ids = sorted({int(i) for i in np.unique(context.instance[stray])})
         raise ValueError(f"{context.where}: xyz values at {int(stray.sum())} pixels of instances {ids} that have no "
                          f"xyz normalisation (only targets of the objects store have one)")
     scale, offset = xyz_scale(lo, size)
+    coded = values.astype(np.float64)
+    coded *= np.take(scale, index, axis=0)
+    coded += np.take(offset, index, axis=0)
+    np.clip(np.rint(coded, out=coded), 1, XYZ_LEVELS + 1, out=coded)
     out = np.zeros(xyz_m.shape, np.uint16)
-    out[owner] = np.clip(np.rint(xyz_m[owner].astype(np.float64) * scale[index] + offset[index]), 1, XYZ_LEVELS + 1)
+    np.put(_rows(out), pixels, _rows(coded.astype(np.uint16)))
     return out
 
 
 def xyz_from_store(coded: np.ndarray, context: FrameContext) -> np.ndarray:
     """Inverse of ``xyz_to_store``: (H, W, 3) float32 metres, 0 off targets."""
-    owner, index, lo, size = _owned(context)
+    pixels, index, lo, size = _owned(context)
+    values = np.take(coded.reshape(-1, 3), pixels, axis=0)
     out = np.zeros(coded.shape, np.float32)
-    out[owner] = decode_xyz(coded[owner], lo[index], size[index])[0]
+    np.put(_rows(out), pixels, _rows(decode_xyz(values, np.take(lo, index, axis=0), np.take(size, index, axis=0))[0]))
     return out
 
 
@@ -352,8 +368,11 @@ def encode_normal(normal: np.ndarray) -> np.ndarray:
     component, computed in float32 (a step of 3.1e-5, rounding within 1 % of a step of the exact
     value); an all-zero vector (no surface) -> 0."""
     half = np.float32(NORMAL_LEVELS / 2.0)
-    coded = np.rint(np.clip(normal, -1.0, 1.0, dtype=np.float32) * half + (half + np.float32(1.0))).astype(np.uint16)
-    coded[~_any_component(normal)] = 0
+    scaled = np.clip(normal, -1.0, 1.0, dtype=np.float32)
+    scaled *= half
+    scaled += half + np.float32(1.0)
+    coded = np.rint(scaled, out=scaled).astype(np.uint16)
+    coded *= _any_component(normal)[..., None]
     return coded
 
 

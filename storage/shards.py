@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import time
-import zlib
 from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
@@ -20,6 +19,11 @@ from factory.frame import Frame, InstanceGT
 from storage import schema
 from storage.location import Location
 from storage.objects_store import StoredObject
+
+try:  # ISA-L's CRC-32: the same values as zlib's, ~8x faster (0.5 vs 4.3 ms for a recipe frame's 10 MB)
+    from isal.isal_zlib import crc32
+except ImportError:
+    from zlib import crc32
 
 
 def megabytes_per_frame(records) -> dict[str, float]:
@@ -57,7 +61,7 @@ class Checksum:
 
     def update(self, data: np.ndarray) -> None:
         """Add a C-contiguous array's bytes (read in place, no copy)."""
-        self.crc = zlib.crc32(data, self.crc)
+        self.crc = crc32(data, self.crc)
         self.size += data.nbytes
 
     def hexdigest(self) -> str:
