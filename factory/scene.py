@@ -23,6 +23,9 @@ from factory.render import RenderConfig, SceneRenderer, Surface, draw_lights
 from factory.textures import PATTERNS, pattern_texture
 
 
+MODELS_KEPT = 16  # variant models a TargetSource keeps (~1-3 MB each at the default mesh sizes)
+
+
 @dataclass
 class SceneConfig:
     """What goes into one scene (the camera and the renderer have their own configs)."""
@@ -69,11 +72,15 @@ class TargetSource:
         return range(self.n_variants) if self.usable is None else self.usable
 
     def model(self, variant: int) -> ObjectModel:
-        """The model of ``variant`` (-1: the canonical one), built once per source, so its trimesh
-        and normals (the renderer's surface tables need them) are computed once per worker."""
+        """The model of ``variant`` (-1: the canonical one), kept for the next scene, so its trimesh
+        and normals (the renderer's surface tables need them) are computed once per worker; at
+        most ``MODELS_KEPT`` variants a source (the oldest goes first), so memory stays bounded."""
+        if variant < 0:
+            return self.canonical
         if variant not in self._models:
-            self._models[variant] = self.canonical if variant < 0 else \
-                self.canonical.with_vertices(self.variant_vertices(variant))
+            if len(self._models) >= MODELS_KEPT:
+                del self._models[next(iter(self._models))]
+            self._models[variant] = self.canonical.with_vertices(self.variant_vertices(variant))
         return self._models[variant]
 
 

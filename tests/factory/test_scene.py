@@ -1,7 +1,7 @@
 """Scene composition: which targets and variants a scene places."""
 import numpy as np
 
-from factory.scene import TargetSource, _choose_targets
+from factory.scene import MODELS_KEPT, TargetSource, _choose_targets
 from tests.factory.render_helpers import mesh_model
 import trimesh
 
@@ -36,7 +36,11 @@ def test_variant_models_are_built_once_per_source():
         calls.append(i)
         return canonical.vertices * (1.0 + 0.1 * i)
 
-    target = TargetSource(canonical, 3, variant_vertices)
+    target = TargetSource(canonical, MODELS_KEPT + 1, variant_vertices)
     first = target.model(2)
     assert target.model(2) is first and target.model(-1) is canonical and calls == [2]
     assert np.array_equal(first.vertices, canonical.vertices * 1.2) and np.array_equal(first.faces, canonical.faces)
+    for variant in range(MODELS_KEPT + 1):
+        target.model(variant)
+    assert len(target._models) == MODELS_KEPT and 2 not in target._models  # the oldest went first
+    assert np.array_equal(target.model(2).vertices, first.vertices) and calls.count(2) == 2
