@@ -1,4 +1,5 @@
-"""The layer rule: ray only in jobs/, zarr only in storage/, factory/ free of both (and of hydra)."""
+"""The layer rule: ray only in jobs/, zarr only in storage/, factory/ free of both (and of hydra);
+Blender's modules only in the Cycles adapter."""
 from __future__ import annotations
 
 import ast
@@ -50,6 +51,18 @@ def test_ray_and_zarr_confined_everywhere():
             offenders.append(f"{rel} imports ray")
         if "zarr" in roots and rel.parts[0] != "storage":
             offenders.append(f"{rel} imports zarr")
+    assert not offenders, "\n".join(offenders)
+
+
+def test_blender_confined_to_the_cycles_adapter():
+    """bpy holds process-wide state: one adapter (factory/cycles.py) owns it, imported lazily there."""
+    offenders = []
+    for path in sorted(ROOT.rglob("*.py")):
+        rel = path.relative_to(ROOT)
+        if rel.parts[0] in (".venv", "build") or rel.parts[0].startswith("."):
+            continue
+        if imported_roots(path) & {"bpy", "mathutils"} and rel.as_posix() != "factory/cycles.py":
+            offenders.append(f"{rel} imports Blender's modules")
     assert not offenders, "\n".join(offenders)
 
 

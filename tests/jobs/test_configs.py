@@ -1,9 +1,13 @@
 """Every option of every config group composes and validates in the main job's schema."""
+import importlib
+import pkgutil
 from pathlib import Path
 
 import pytest
 from hydra import compose, initialize_config_dir
 
+import jobs
+from factory import cycles
 from jobs.common import CONF_DIR
 
 GENERATE_GROUPS = ["objects", "deform", "scene", "camera", "render", "storage", "cluster"]
@@ -18,6 +22,8 @@ def options(group: str) -> list[str]:
 def test_generate_composes_every_option(group, option):
     from jobs.generate import settings_from
 
+    if (group, option) == ("render", "cycles") and not cycles.available():
+        pytest.skip("render=cycles needs Blender's bpy module (make cycles)")
     overrides = [f"{group}={option}", *REQUIRED.get(f"{group}/{option}", [])]
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         cfg = compose(config_name="generate", overrides=overrides)
@@ -35,13 +41,8 @@ def test_generate_keys_users_type_stay_stable():
 
 @pytest.mark.parametrize("config_name", sorted(p.stem for p in Path(CONF_DIR).glob("*.yaml") if p.stem != "hydra_quiet"))
 def test_every_primary_config_composes(config_name):
-    import importlib
-    for module in ("jobs.objects", "jobs.generate", "jobs.preview", "jobs.deform", "jobs.export_bop", "jobs.train",
-                   "jobs.fixtures"):
-        try:
-            importlib.import_module(module)
-        except ModuleNotFoundError:
-            pass
+    for module in pkgutil.iter_modules(jobs.__path__):  # each entry point registers its schema in the ConfigStore
+        importlib.import_module(f"jobs.{module.name}")
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         cfg = compose(config_name=config_name)
     assert cfg is not None
