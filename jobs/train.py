@@ -345,6 +345,13 @@ def run_training(data: str, source: FrameSource, config: TrainConfig, out_dir: s
              "AR_MSSD %.3f, AR_MSPD %.3f, pose found %.3f; wrote metrics.json, results.csv, targets.json, %s",
              len(records), time.perf_counter() - start, _fmt(metrics["median_te_mm"]), _fmt(metrics["median_re_deg"]),
              metrics["add_recall"], metrics["ar_mssd"], metrics["ar_mspd"], metrics["pose_found"], ", ".join(figures))
+    for fit in ("bend", "bend_oracle"):
+        if fit in metrics["overall"]:
+            b = metrics["overall"][fit]
+            log.info("%s fit of %d deformed crops: median per-vertex %s mm (rigid %s mm), te %s mm, re %s deg, "
+                     "bend error %s deg", fit, b["vertex_mm"]["n"], _fmt(b["vertex_mm"]["median"]),
+                     _fmt(b["rigid_vertex_mm"]["median"]), _fmt(b["te_mm"]["median"]), _fmt(b["re_deg"]["median"]),
+                     _fmt(b["total_err_deg"]["median"]))
     return metrics
 
 
