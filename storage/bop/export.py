@@ -128,8 +128,8 @@ def export_shard(root: Path, reader, config: BopExportConfig, *, dataset_name: s
     if config.xyz and normalisation is None:
         raise ValueError("export_shard: config.xyz needs the models' xyz normalisation (write the models first)")
     work = root / PARTIAL_DIR / f"{config.split}-{shard_id:06d}-{uuid.uuid4().hex[:12]}"
-    stored = [c.name for c in reader.channels]
-    channels = config.channels(stored)
+    held = [c.name for c in reader.channels]
+    channels = config.channels(held)
     for channel in channels:
         (work / channel.bop.folder).mkdir(parents=True, exist_ok=True)
     per_image = [c for c in channels if c.bop.per == "image"]
@@ -186,7 +186,7 @@ def export_shard(root: Path, reader, config: BopExportConfig, *, dataset_name: s
         (work / "scene_gt_coco.json").write_text(json.dumps(coco))
     record = {"format": "poseforge-bop-scene", "format_version": 1, "shard_id": shard_id,
               "checksums": reader.record["checksums"], "n_images": len(reader), "n_gt": n_gt,
-              "options": config.identity(stored), "obj_ids": sorted(used),
+              "options": config.identity(held), "obj_ids": sorted(used),
               "scene_index": [reader.scene_index(i) for i in range(len(reader))],
               "view_index": [reader.view_index(i) for i in range(len(reader))]}
     write_bop_json(work / EXPORT_RECORD, record)

@@ -230,6 +230,9 @@ def test_export_writes_what_the_frames_as_rendered_give(exported_jpg, run):
             assert (scene / "xyz" / name).read_bytes() == encode_image(xyz, ".png")
             normal = np.where(owner[..., None], schema.encode_normal(frame.normal[window]), 0).astype(np.uint16)
             assert (scene / "normal" / name).read_bytes() == encode_image(normal, ".png")
+    folders = sorted(p.name for p in scene.iterdir() if p.is_dir())
+    for record in (bop.read_json(exported_jpg / bop.EXPORT_JSON), bop.read_json(scene / bop.EXPORT_RECORD)):
+        assert sorted(record["options"]["folders"]) == folders  # the rgb copied is listed too
 
 
 def test_reader_is_a_picklable_frame_source(exported, run):
