@@ -237,6 +237,19 @@ class ShapeCache:
         return geometry
 
 
+def _farthest_facet(points: np.ndarray, equations: np.ndarray, rows: int = 1 << 16) -> tuple[np.ndarray, np.ndarray]:
+    """Per point of ``points`` (P, 3): the facet of ``equations`` (F, 4) it lies farthest beyond
+    (P,) int64 and that signed distance (P,) metres, ``rows`` points at a time, so a dense round
+    mesh (1 M hull vertices, 600 facets) needs 0.3 GB, not 4.5."""
+    facet = np.empty(len(points), dtype=np.int64)
+    distance = np.empty(len(points))
+    for start in range(0, len(points), rows):
+        signed = points[start:start + rows] @ equations[:, :3].T + equations[:, 3]
+        facet[start:start + rows] = signed.argmax(axis=1)
+        distance[start:start + rows] = signed[np.arange(len(signed)), facet[start:start + rows]]
+    return facet, distance
+
+
 def simplified_hull(points: np.ndarray, tolerance: float) -> np.ndarray:
     """(H, 3) vertices of a convex polytope inside the convex hull of ``points`` (P, 3) such
     that no point lies more than ``tolerance`` outside any of its facet planes: quickhull
@@ -260,9 +273,7 @@ def simplified_hull(points: np.ndarray, tolerance: float) -> np.ndarray:
         except QhullError:
             chosen.append(next(i for i in far_first if i not in chosen))
     while True:
-        signed = vertices @ hull.equations[:, :3].T + hull.equations[:, 3]
-        facet = signed.argmax(axis=1)
-        distance = signed[np.arange(len(vertices)), facet]
+        facet, distance = _farthest_facet(vertices, hull.equations)
         beyond = np.flatnonzero(distance > tolerance)
         if len(beyond) == 0:
             return vertices[chosen]
