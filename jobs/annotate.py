@@ -245,7 +245,8 @@ def _frame_record(stem: str, result, j: int, specs, keys) -> dict:
 
 def summary(result: dict) -> str:
     a = result["annotation"]
-    lines = [f"{result['frames']} frame(s) annotated ({a.source} poses), {len(result['not_annotated'])} not annotated"]
+    how = "propagated through poses.json" if a.source == "poses" else "static camera"
+    lines = [f"{result['frames']} frame(s) annotated ({how}), {len(result['not_annotated'])} not annotated"]
     for r in a.fixtures:
         lines.append(f"  {r.spec.name}: mean over {len(r.frames_used)} fixture-on frame(s), spread {r.spread_mm:.3f} mm / "
                      f"{r.spread_deg:.3f} deg, {len(r.frames_rejected)} rejected")
