@@ -14,7 +14,7 @@ RSS_REPORT = """
 import resource, runpy, sys
 sys.argv = ["forge-objects", *sys.argv[1:]]
 try:
-    runpy.run_module("jobs.objects", run_name="__main__")
+    runpy.run_module("jobs.objects", run_name="__main__", alter_sys=True)
 finally:
     print(f"peak_rss_mb={resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f}", file=sys.stderr)
 """
