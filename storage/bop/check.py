@@ -150,12 +150,14 @@ class _Checker:
             return None
 
     def check_export_json(self) -> None:
-        """A poseforge export's ``export.json``, if there is one: the folders it lists must be in every scene."""
+        """A poseforge export's ``export.json``, if there is one: the folders it lists (exports made before
+        it listed them list none) must be in every scene."""
         path = self.root / EXPORT_JSON
         record = self.load_json("dataset", path) if path.is_file() else None
-        if record is None:
+        options = record.get("options") if isinstance(record, dict) else None
+        if not isinstance(options, dict) or "folders" not in options:
             return
-        folders = record.get("options", {}).get("folders") if isinstance(record, dict) else None
+        folders = options["folders"]
         if not (isinstance(folders, list) and all(isinstance(f, str) for f in folders)):
             self.fail("dataset", path, "json", "options.folders must be a list of folder names")
             return

@@ -186,3 +186,6 @@ def test_a_dataset_claiming_an_optional_channel_has_all_its_files(exported, expo
     report = bop.check_bop(root)
     assert report.violations and all(v.path.startswith(f"train_pbr/000000/{channel.bop.folder}/")
                                      and v.check == "layout" for v in report.violations)
+    del record["options"]["folders"]  # an export made before export.json listed its folders claims none
+    (root / bop.EXPORT_JSON).write_text(bop.bop_json_text(record))
+    assert bop.check_bop(root).ok
