@@ -1,12 +1,12 @@
 """Writing frames into a shard at the BOP'20 recipe (640 x 480): CPU ms/frame of each store kernel
 (``Channel.to_store``: xyz and normal coding), of each channel's codec, and of ``ShardWriter.add``
 as a whole, next to the kernels of format 2's first version (``before_*`` below, the same-run
-baseline, with zlib's CRC-32 for the checksums); the stored values and checksums of both are
+baseline, with zlib's CRC-32 for the checksums and one zarr call per frame); the stored values and checksums of both are
 compared (they must be the same).
 
 Frames: decoded from shard 0 of ``BENCH_STORE_RUN`` (a run made with ``storage.channels=[normal]``),
 else rendered here by forge-generate at the recipe (``scene=bop_pbr``, 1 shard of 1 scene x
-``BENCH_STORE_VIEWS`` views, default 6).
+``BENCH_STORE_VIEWS`` views, default 8: one write block).
 """
 import dataclasses
 import os
@@ -23,7 +23,7 @@ from storage import schema, shards
 from storage.location import Location
 from storage.shards import ShardReader, ShardWriter
 
-VIEWS = int(os.environ.get("BENCH_STORE_VIEWS", "6"))
+VIEWS = int(os.environ.get("BENCH_STORE_VIEWS", "8"))
 ROUNDS = 5
 
 
@@ -92,23 +92,24 @@ def cpu_ms(fn, frames) -> float:
 
 def write_ms(reader, frames, work: Path, before: bool, channels) -> tuple[float, dict]:
     """(CPU ms per frame of ``ShardWriter.add`` (kernels, codecs, checksums, zarr) storing the optional
-    ``channels``, the commit record's checksums); ``before``: the ``before_*`` kernels, zlib's CRC-32."""
+    ``channels``, the commit record's checksums); ``before``: the ``before_*`` kernels, zlib's CRC-32
+    and one zarr call per frame and array."""
     best, checksums = np.inf, {}
     for attempt in range(ROUNDS):
-        writer = ShardWriter(Location(str(work / f"{before}{channels}{attempt}")), 0, len(frames), reader.height,
-                             reader.width, normalisation=reader.normalisation, channels=channels)
-        if before:
-            writer.channels = tuple(dataclasses.replace(c, to_store=BEFORE.get(c.name, c.to_store))
-                                    for c in writer.channels)
-        crc = shards.crc32
-        shards.crc32 = zlib.crc32 if before else crc
+        crc, block = shards.crc32, shards.WRITE_BLOCK
+        shards.crc32, shards.WRITE_BLOCK = (zlib.crc32, 1) if before else (crc, block)
         try:
+            writer = ShardWriter(Location(str(work / f"{before}{channels}{attempt}")), 0, len(frames), reader.height,
+                                 reader.width, normalisation=reader.normalisation, channels=channels)
+            if before:
+                writer.channels = tuple(dataclasses.replace(c, to_store=BEFORE.get(c.name, c.to_store))
+                                        for c in writer.channels)
             start = time.process_time()
             for index, frame in enumerate(frames):
                 writer.add(frame, scene_index=0, view_index=index)
             best = min(best, time.process_time() - start)
         finally:
-            shards.crc32 = crc
+            shards.crc32, shards.WRITE_BLOCK = crc, block
         checksums = writer.commit(seed=0)["checksums"]
     return 1000.0 * best / len(frames), checksums
 
@@ -139,7 +140,8 @@ def main() -> None:
                                                              schema.OPTIONAL_CHANNELS)):
             (now, sums), (then, sums_before) = (write_ms(reader, frames, work, before, channels) for before in (0, 1))
             print(f"writer  ShardWriter.add, {label:<18} {now:6.2f} ms/frame CPU; baseline (first format 2 kernels, "
-                  f"zlib CRC-32) {then:6.2f} ms/frame ({then / now:4.2f}x); same checksums: {sums == sums_before}")
+                  f"zlib CRC-32, a zarr call per frame) {then:6.2f} ms/frame ({then / now:4.2f}x); same checksums: "
+                  f"{sums == sums_before}")
 
 
 if __name__ == "__main__":

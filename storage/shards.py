@@ -1,8 +1,9 @@
 """Shards of frames in zarr v3: a writer that commits last, and a reader that sees only commits.
 
-A shard is written by one task: image arrays one frame per chunk as frames stream in, small
-per-frame arrays and the per-instance table at the end, then the commit record (frame count,
-per-array checksums of the decoded bytes, seed, timings) as a separate object, atomically.
+A shard is written by one task: image arrays one frame per chunk as frames stream in (handed to
+zarr ``WRITE_BLOCK`` frames at a time), small per-frame arrays and the per-instance table at the
+end, then the commit record (frame count, per-array checksums of the decoded bytes, seed,
+timings) as a separate object, atomically.
 Checksums are over decoded array bytes, so they compare runs independently of compression.
 """
 from __future__ import annotations
@@ -75,6 +76,7 @@ def array_checksum(values: np.ndarray) -> str:
 
 
 READ_BLOCK = 8  # frames per zarr call for sequential readers
+WRITE_BLOCK = 8  # frames the writer gathers per zarr call (zarr's per-call cost is ~1 ms an array)
 
 
 class ShardWriter:
@@ -108,6 +110,8 @@ class ShardWriter:
                                  "depth_scale_mm": schema.DEPTH_SCALE_MM, "rgb": rgb,
                                  "jpeg_quality": int(jpeg_quality), **(attrs or {})})
         self.images = {}
+        self.block = min(WRITE_BLOCK, n_frames)
+        self.pending = {}  # image channel -> (block, ...) frames not yet handed to zarr (~10 MB a recipe frame)
         self.hashers = {}
         self.lossy = set()  # arrays whose decoded bytes differ from those written: hashed as read back
         for channel in (c for c in self.channels if c.spec.per_frame_chunk):
@@ -119,6 +123,7 @@ class ShardWriter:
             self.images[channel.name] = self.group.create_array(
                 channel.name, shape=(n_frames, *shape), chunks=(1, *shape), dtype=channel.spec.dtype,
                 fill_value=0, config=schema.WRITE_CONFIG, attributes={"unit": channel.spec.unit}, **codecs)
+            self.pending[channel.name] = np.empty((self.block, *shape), channel.spec.dtype)
             self.hashers[channel.name] = Checksum()
             if channel.codec == "rgb" and rgb == "jpeg":
                 self.lossy.add(channel.name)
@@ -147,17 +152,30 @@ class ShardWriter:
             if channel.to_store is not None:
                 value = channel.to_store(value, context)
             if channel.spec.per_frame_chunk:
-                array = self.images[channel.name]
-                data = np.ascontiguousarray(value, dtype=array.dtype)
-                array[self.count] = data
-                self.hashers[channel.name].update(array[self.count] if channel.name in self.lossy else data)
+                slot = self.pending[channel.name][self.count % self.block]
+                slot[...] = value
+                if channel.name not in self.lossy:
+                    self.hashers[channel.name].update(slot)
             else:
                 self.small[channel.name].append(value)
         for gt in frame.instances:
             for name, values in self.rows.items():
                 values.append(self.count if name == "frame" else getattr(gt, name))
         self.count += 1
+        if self.count % self.block == 0 or self.count == self.n_frames:
+            self._flush()
         self.write_seconds += time.perf_counter() - start
+
+    def _flush(self) -> None:
+        """Hand the pending frames to zarr, one call an array (a chunk is still one frame); the lossy
+        arrays are hashed as read back, frame by frame."""
+        start = (self.count - 1) // self.block * self.block
+        for name, pending in self.pending.items():
+            array = self.images[name]
+            array[start:self.count] = pending[:self.count - start]
+            if name in self.lossy:
+                for frame in array[start:self.count]:
+                    self.hashers[name].update(frame)
 
     def _frame_normalisation(self, gts) -> dict[int, dict]:
         """The xyz normalisation of the frame's targets (looked up once per object)."""

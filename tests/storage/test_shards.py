@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import zarr
 
-from storage import schema
+from storage import schema, shards
 from storage.images import decode_image, encode_image
 from storage.location import Location
 from storage.shards import (ShardReader, ShardWriter, format_megabytes, megabytes_per_frame,
@@ -177,3 +177,22 @@ def test_optional_channels_are_stored_only_when_asked(tmp_path):
     writer = ShardWriter(location, 1, 1, 24, 32, normalisation=NORMALISATION, channels=("normal",))
     with pytest.raises(ValueError, match=r"has no \['normal'\], which this shard stores"):
         writer.add(without, scene_index=0, view_index=0)
+
+
+@pytest.mark.parametrize("rgb", ["jpeg", "png"])
+def test_frames_across_write_blocks(tmp_path, rgb):
+    """More frames than one write block: every frame lands in its own chunk, in order, and the
+    checksums (of the decoded pixels for jpeg) are those of writing one frame at a time."""
+    rng = np.random.default_rng(10)
+    frames = [random_frame(rng) for _ in range(shards.WRITE_BLOCK + 3)]
+    record = write_shard(Location(str(tmp_path / "blocks")), 0, frames, rgb=rgb)
+    reader = ShardReader(Location(str(tmp_path / "blocks")), 0)
+    assert reader.checksums() == record["checksums"]
+    for i in (0, shards.WRITE_BLOCK - 1, shards.WRITE_BLOCK, len(frames) - 1):
+        assert np.array_equal(reader.frame(i).instance, frames[i].instance) and reader.view_index(i) == i % 2
+    block, shards.WRITE_BLOCK = shards.WRITE_BLOCK, 1
+    try:
+        single = write_shard(Location(str(tmp_path / "single")), 0, frames, rgb=rgb)
+    finally:
+        shards.WRITE_BLOCK = block
+    assert single["checksums"] == record["checksums"]
