@@ -270,8 +270,16 @@ def generate(settings: Settings, cluster: ClusterConfig) -> dict:
         raise JobFailed(f"cluster=ray needs a run_dir every worker can reach (an s3://, gs:// or shared-filesystem "
                         f"URL); {store.location.url} is local to this machine. Pass run_dir=s3://... or a path on a "
                         f"shared filesystem as file:///shared/...")
+    loaded = load_targets(settings.objects)
+    for path, reason in loaded.rejected:
+        print(f"rejected: {path}: {reason}", flush=True)
+    if not loaded.models:
+        raise JobFailed(f"no usable object among {len(loaded.rejected)} file(s); nothing to generate")
+    # The objects that loaded are part of the run: a file repaired later would change every scene's
+    # draws, so resuming with another set is refused with the difference instead of mixing the two.
+    identity = {**settings.identity(), "objects_loaded": {str(m.obj_id): m.name for m in loaded.models}}
     try:
-        manifest = store.create_or_check(settings.identity(), seed=settings.seed,
+        manifest = store.create_or_check(identity, seed=settings.seed,
                                          plan={"n_shards": settings.run.n_shards},
                                          package_version=importlib.metadata.version("poseforge"))
     except RunConfigMismatch as exc:
@@ -295,9 +303,6 @@ def generate(settings: Settings, cluster: ClusterConfig) -> dict:
         except ValueError as exc:
             raise JobFailed(str(exc)) from None
         with Cluster(cluster) as workers:
-            loaded = load_targets(settings.objects)
-            if loaded.rejected:
-                raise JobFailed("object files rejected: " + "; ".join(f"{p}: {r}" for p, r in loaded.rejected))
             settings_ref = workers.put(settings)
             todo = [(settings_ref, m) for m in loaded.models if not object_done(store.location, m.obj_id)]
             _require_all(workers.map(prepare_object_task, todo, key=lambda a: a[1].obj_id, desc="objects", unit="object",
@@ -322,7 +327,7 @@ def generate(settings: Settings, cluster: ClusterConfig) -> dict:
     write_contact_sheet(store, states)
     status = store.status(states)
     return {**status, "skipped_committed": ledger.n_shards - len(ledger.todo), "ran": len(outcome.done) + len(outcome.failed),
-            "frames_this_run": outcome.frames, "seconds": outcome.seconds}
+            "frames_this_run": outcome.frames, "seconds": outcome.seconds, "rejected_objects": loaded.rejected}
 
 
 class ShardLedger:
@@ -431,10 +436,16 @@ def main(cfg: DictConfig) -> None:
           f"{summary['bytes'] / 1e6:.1f} MB; this run: {summary['frames_this_run']} frames in {summary['seconds']:.1f} s")
     print(f"data: {settings.run_dir}/shards  contact sheet: {settings.run_dir}/contact_sheet.png  "
           f"status: forge-status {settings.run_dir}")
+    problems = []
     if summary["failed"]:
         lines = "\n".join(f"  shard {k}: {v}" for k, v in sorted(summary["failed"].items()))
-        raise JobFailed(f"{len(summary['failed'])} shard(s) failed (recorded in the run store; re-run the same "
+        problems.append(f"{len(summary['failed'])} shard(s) failed (recorded in the run store; re-run the same "
                         f"command to retry them):\n{lines}")
+    if summary["rejected_objects"]:
+        problems.append(f"{len(summary['rejected_objects'])} object file(s) rejected (listed above); the run holds "
+                        f"the others")
+    if problems:
+        raise JobFailed("\n".join(problems))
 
 
 if __name__ == "__main__":

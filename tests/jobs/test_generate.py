@@ -190,3 +190,25 @@ def test_variants_that_miss_the_quality_limits_are_not_placed(tmp_path, caplog):
     group = shard_group(tmp_path / "run", 0)
     placed, targets = group["instances/variant_id"][...], group["instances/is_target"][...]
     assert len(placed[targets]) > 0 and (placed[targets] == -1).all()
+
+
+def test_rejected_object_files_are_listed_and_the_rest_generated(tmp_path):
+    """A folder with a broken mesh: one line names it, the good objects fill the run, exit 1; repairing
+    the file later is refused on resume (the object set is part of the run), never mixed in."""
+    import trimesh
+
+    meshes = tmp_path / "meshes"
+    meshes.mkdir()
+    trimesh.creation.box((0.06, 0.05, 0.04)).export(meshes / "a_box.ply")
+    (meshes / "b_broken.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 9\n")
+    files = ["objects=files", f"objects.glob={meshes}/*.ply", "objects.names=[]", "run.n_shards=1",
+             "run.scenes_per_shard=1", "cluster=serial"]
+    run_dir = tmp_path / "run"
+    result = forge(run_dir, *files, check=1)
+    assert f"rejected: {meshes / 'b_broken.ply'}" in result.stdout
+    assert "1 object file(s) rejected" in result.stderr
+    assert (run_dir / schema.shard_commit(0)).exists()
+
+    trimesh.creation.box((0.05, 0.05, 0.05)).export(meshes / "b_broken.ply")
+    result = forge(run_dir, *files, check=1)
+    assert "objects_loaded" in result.stderr and "b_broken" in result.stderr
