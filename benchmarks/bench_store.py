@@ -76,7 +76,8 @@ def chunk_encoder(channel: schema.Channel, reader: ShardReader):
     if channel.codec == "rgb" and reader.rgb != "raw":
         return imagecodecs.numcodecs.Jpeg(level=reader.jpeg_quality).encode if reader.rgb == "jpeg" else \
             imagecodecs.numcodecs.Png().encode
-    return numcodecs.Blosc(cname=schema.DEFAULT_CODEC, clevel=schema.DEFAULT_CLEVEL, shuffle=numcodecs.Blosc.SHUFFLE).encode
+    return numcodecs.Blosc(cname=schema.DEFAULT_CODEC, clevel=schema.DEFAULT_CLEVEL,
+                           shuffle=numcodecs.Blosc.SHUFFLE).encode
 
 
 def cpu_ms(fn, frames) -> float:
@@ -119,7 +120,8 @@ def main() -> None:
         work = Path(tmp)
         reader, frames = recipe_frames(work)
         contexts = [schema.FrameContext("bench", f.instance, tuple(f.instances), reader.normalisation) for f in frames]
-        owned = np.mean([np.isin(f.instance, [g.instance_id for g in f.instances if g.is_target]).mean() for f in frames])
+        owned = np.mean([np.isin(f.instance, [g.instance_id for g in f.instances if g.is_target]).mean()
+                         for f in frames])
         print(f"{len(frames)} frames {reader.width}x{reader.height}, {np.mean([len(f.instances) for f in frames]):.0f} "
               f"instances, {100 * owned:.0f} % of the pixels on targets")
         for name, before in BEFORE.items():
@@ -127,15 +129,15 @@ def main() -> None:
             pairs = list(zip(frames, contexts))
             now = cpu_ms(lambda p: channel.to_store(getattr(p[0], channel.field), p[1]), pairs)
             then = cpu_ms(lambda p: before(getattr(p[0], channel.field), p[1]), pairs)
-            same = all(np.array_equal(channel.to_store(getattr(f, channel.field), c), before(getattr(f, channel.field), c))
-                       for f, c in pairs)
+            same = all(np.array_equal(channel.to_store(getattr(f, channel.field), c),
+                                      before(getattr(f, channel.field), c)) for f, c in pairs)
             print(f"kernel  {name:<7} to_store {now:6.2f} ms/frame; baseline (format 2 as first written) {then:6.2f} "
                   f"ms/frame ({then / now:4.1f}x); same bytes: {same}")
         stored = [reader.stored(i) for i in range(len(frames))]
         for channel in (c for c in schema.FRAME_CHANNELS if c.spec.per_frame_chunk):
             encode = chunk_encoder(channel, reader)
-            print(f"codec   {channel.name:<11} {channel.codec:<8} {cpu_ms(lambda s: encode(s[channel.name]), stored):6.2f} "
-                  f"ms/frame")
+            ms = cpu_ms(lambda s: encode(s[channel.name]), stored)
+            print(f"codec   {channel.name:<11} {channel.codec:<8} {ms:6.2f} ms/frame")
         for label, channels in (("default channels", ()), ("+ optional " + ",".join(schema.OPTIONAL_CHANNELS),
                                                              schema.OPTIONAL_CHANNELS)):
             (now, sums), (then, sums_before) = (write_ms(reader, frames, work, before, channels) for before in (0, 1))

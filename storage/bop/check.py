@@ -21,7 +21,8 @@ from factory.objects.model import diameter
 from factory.raycast import RayScene
 from storage import schema
 from storage.bop.layout import (DEFAULT_SPLIT, EXPORT_JSON, MODELS_DIR, MODELS_INFO, SCENE_FILES, SCENE_RE,
-                                VARIANTS_JSON, XYZ_NORMALISATION, bop_file_name, bop_obj_id, depth_name, find_rgb, mask_name, rgb_name)
+                                VARIANTS_JSON, XYZ_NORMALISATION, bop_file_name, bop_obj_id, depth_name, find_rgb,
+                                mask_name, rgb_name)
 from storage.bop.reader import PLY_CLASSIC_TYPES, ply_header, read_ply_mesh
 from storage.images import decode_image
 

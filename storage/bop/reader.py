@@ -59,8 +59,8 @@ class BopDataset:
 
     Frames are rebuilt from the files: rgb, depth (z, metres), amodal and visible masks as bit
     planes (instance k = gt index k - 1 of the image), canonical xyz from ``xyz/`` where the
-    dataset has it (zeros otherwise), normals from ``normal/`` (None without that folder), K and T_w2c (identity when scene_camera has no
-    cam_R_w2c). With ``models/variants.json`` (a poseforge export), an instance of a variant
+    dataset has it (zeros otherwise), normals from ``normal/`` (None without that folder), K and
+    T_w2c (identity when scene_camera has no cam_R_w2c). With ``models/variants.json`` (a poseforge export), an instance of a variant
     obj_id reports its base obj_id and variant id, and ``objects`` holds the base objects; other
     datasets have each obj_id as its own rigid model (variant -1).
 
