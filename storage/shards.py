@@ -15,16 +15,12 @@ from typing import Any
 
 import numpy as np
 import zarr
+from isal.isal_zlib import crc32  # ISA-L's CRC-32: zlib's values, ~8x faster (0.5 vs 4.3 ms a recipe frame)
 
 from factory.frame import Frame, InstanceGT
 from storage import schema
 from storage.location import Location
 from storage.objects_store import StoredObject
-
-try:  # ISA-L's CRC-32: the same values as zlib's, ~8x faster (0.5 vs 4.3 ms for a recipe frame's 10 MB)
-    from isal.isal_zlib import crc32
-except ImportError:
-    from zlib import crc32
 
 
 def megabytes_per_frame(records) -> dict[str, float]:
