@@ -24,7 +24,7 @@ def test_point_is_named_by_the_swept_keys_only():
 def test_sweep_points_status_and_resume(tmp_path):
     root = tmp_path / "sweep"
     cmd = [sys.executable, "-m", "jobs.generate", "-m", "scene.n_targets=1,2", f"run_dir={root}", *TINY]
-    first = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    first = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)  # Hydra writes multirun.yaml there
     assert first.returncode == 0, first.stdout + first.stderr
     assert sorted(p.name for p in root.iterdir() if p.is_dir()) == ["scene.n_targets=1", "scene.n_targets=2"]
     sweep = json.loads((root / "sweep.json").read_text())
@@ -36,5 +36,5 @@ def test_sweep_points_status_and_resume(tmp_path):
     assert "scene.n_targets=1  1/1 committed, 0 failed, 0 pending, 1 frames" in lines[1]
     assert "scene.n_targets=2  1/1 committed" in lines[2]
     assert lines[3].split()[:3] == ["total", "2/2", "committed,"] and " 2 frames" in lines[3]
-    again = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert again.returncode == 0 and again.stdout.count("(1 already were)") == 2, again.stdout + again.stderr
