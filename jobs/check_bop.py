@@ -12,6 +12,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from jobs.common import argv_entry_point
 from storage.bop import DEFAULT_SPLIT, check_bop
 
 
@@ -54,8 +55,7 @@ def run(argv) -> int:
     return 0 if report.ok else 1
 
 
-def main() -> None:
-    sys.exit(run(sys.argv[1:]))
+main = argv_entry_point(run)
 
 
 if __name__ == "__main__":

@@ -28,6 +28,15 @@ class JobFailed(RuntimeError):
     """A job that ran but did not fully succeed; the message is the summary, exit code 1."""
 
 
+def argv_entry_point(run: Callable[[list[str]], int]) -> Callable[[], None]:
+    """The console-script ``main`` of an argparse job: ``run(argv)`` returns the exit code."""
+
+    def main() -> None:
+        sys.exit(run(sys.argv[1:]))
+
+    return main
+
+
 def entry_point(fn: Callable[[DictConfig], None]) -> Callable[[DictConfig], None]:
     """Turn config and input errors into one readable line and an exit code (2 and 1)."""
 

@@ -21,6 +21,7 @@ import numpy as np
 
 from factory.frame import InstanceGT
 from factory.train.metrics import GroundTruth, bop_scores
+from jobs.common import argv_entry_point
 from storage.bop import bop_obj_id, open_bop
 from storage.bop_results import camera_width, read_results, read_targets
 from storage.location import write_atomic
@@ -93,8 +94,7 @@ def run(argv) -> int:
     return 0
 
 
-def main() -> None:
-    sys.exit(run(sys.argv[1:]))
+main = argv_entry_point(run)
 
 
 if __name__ == "__main__":

@@ -37,6 +37,7 @@ from factory.render import RenderConfig
 from factory.rng import derive_rng
 from factory.scene import SceneConfig, TargetSource, make_scene
 from jobs.common import CONF_DIR, JobFailed, entry_point, stage_config
+from jobs.stages import SceneStages
 from jobs.fanout import Cluster, ClusterConfig
 from storage.location import Location
 from storage.objects_store import (StoredObject, object_done, stored_object_ids, variant_chunk_done,
@@ -101,15 +102,10 @@ class DebugConfig:
 
 
 @dataclass
-class GenerateJob:
+class GenerateJob(SceneStages):
     run_dir: str = "runs/demo"
     seed: int = 0
     run: RunConfig = field(default_factory=RunConfig)
-    objects: ObjectsConfig = field(default_factory=ObjectsConfig)
-    deform: DeformConfig = field(default_factory=DeformConfig)
-    scene: SceneConfig = field(default_factory=SceneConfig)
-    camera: CameraConfig = field(default_factory=CameraConfig)
-    render: RenderConfig = field(default_factory=RenderConfig)
     storage: StorageConfig = field(default_factory=StorageConfig)
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
     debug: DebugConfig = field(default_factory=DebugConfig)
@@ -279,7 +275,7 @@ def generate(settings: Settings, cluster: ClusterConfig) -> dict:
     # draws, so resuming with another set is refused with the difference instead of mixing the two.
     identity = {**settings.identity(), "objects_loaded": {str(m.obj_id): m.name for m in loaded.models}}
     try:
-        manifest = store.create_or_check(identity, seed=settings.seed,
+        store.create_or_check(identity, seed=settings.seed,
                                          plan={"n_shards": settings.run.n_shards},
                                          package_version=importlib.metadata.version("poseforge"))
     except RunConfigMismatch as exc:

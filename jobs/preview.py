@@ -6,7 +6,7 @@ in memory (no run store), so this is the quickest look at what a config produces
 rays, which render=cycles switches off because it discards that RGB) next to Cycles'.
 """
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import hydra
@@ -24,21 +24,17 @@ from factory.render import RenderConfig
 from factory.rng import derive_rng
 from factory.scene import SceneConfig, TargetSource, build_scene
 from jobs.common import CONF_DIR, JobFailed, entry_point, stage_config
+from jobs.stages import SceneStages
 from storage.images import write_png
 
 
 @dataclass
-class PreviewJob:
+class PreviewJob(SceneStages):
     out: str = "preview.png"
     seed: int = 0
     n_variants: int = 2
     max_views: int = 6
     tile_width: int = 256
-    objects: ObjectsConfig = field(default_factory=ObjectsConfig)
-    deform: DeformConfig = field(default_factory=DeformConfig)
-    scene: SceneConfig = field(default_factory=SceneConfig)
-    camera: CameraConfig = field(default_factory=CameraConfig)
-    render: RenderConfig = field(default_factory=RenderConfig)
 
 
 ConfigStore.instance().store(name="preview_schema", node=PreviewJob)

@@ -16,6 +16,7 @@ from pathlib import Path
 
 from factory.config import ConfigError
 from factory.tags import DETECTORS, FAMILIES, DetectConfig, detect_tags, draw_detections
+from jobs.common import argv_entry_point
 from storage.images import read_image, write_png
 
 
@@ -73,8 +74,7 @@ def run(argv) -> int:
     return 0
 
 
-def main() -> None:
-    sys.exit(run(sys.argv[1:]))
+main = argv_entry_point(run)
 
 
 if __name__ == "__main__":
