@@ -242,6 +242,16 @@ def rotation_error(R) -> float:
     return float(np.abs(R.T @ R - np.eye(3)).max())
 
 
+def _hit_triangles(scene: RayScene, vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, R: np.ndarray,
+                   t: np.ndarray, ys: np.ndarray, xs: np.ndarray):
+    """The posed model's first hits at pixels (ys, xs), the rays' directions and, for each hit, the
+    (n_hit, 3, 3) corners (from ``vertices``, float64) of the triangle it lies in."""
+    origins, dirs = model_rays(K, R, t, ys, xs)
+    hits = scene.first_hits(origins, dirs)
+    corners = np.asarray(vertices, np.float64)[np.asarray(faces)[hits.prim[hits.hit]]]
+    return hits, dirs, corners
+
+
 def canonical_coordinates(scene: RayScene, canonical_vertices: np.ndarray, faces: np.ndarray, K: np.ndarray,
                           R: np.ndarray, t: np.ndarray, ys: np.ndarray, xs: np.ndarray) -> np.ndarray:
     """(N, 3) canonical-model coordinates (mm) of the surface seen at pixels (ys, xs), NaN on a miss.
@@ -250,12 +260,9 @@ def canonical_coordinates(scene: RayScene, canonical_vertices: np.ndarray, faces
     ``faces``; ``canonical_vertices`` (V, 3) mm are the undeformed model's vertices of the same
     topology, so a hit's triangle and barycentrics locate the same material point on both.
     """
-    origins, dirs = model_rays(K, R, t, ys, xs)
-    hits = scene.first_hits(origins, dirs)
+    hits, _, corners = _hit_triangles(scene, canonical_vertices, faces, K, R, t, ys, xs)
     out = np.full((len(ys), 3), np.nan)
-    ok = hits.hit
-    corners = np.asarray(canonical_vertices, np.float64)[np.asarray(faces)[hits.prim[ok]]]
-    out[ok] = np.einsum("nk,nkc->nc", hits.barycentric()[ok].astype(np.float64), corners)
+    out[hits.hit] = np.einsum("nk,nkc->nc", hits.barycentric()[hits.hit].astype(np.float64), corners)
     return out
 
 
@@ -264,11 +271,9 @@ def surface_normals(scene: RayScene, vertices: np.ndarray, faces: np.ndarray, K:
     """(N, 3) camera-frame unit face normals of the posed model at pixels (ys, xs), turned towards the
     camera (``n . ray <= 0``); NaN on a miss. ``scene`` holds the model's mesh (``vertices`` (V, 3) mm,
     ``faces`` (F, 3)) in its own frame; pose (R, t mm) maps it into the camera."""
-    origins, dirs = model_rays(K, R, t, ys, xs)
-    hits = scene.first_hits(origins, dirs)
+    hits, dirs, corners = _hit_triangles(scene, vertices, faces, K, R, t, ys, xs)
     out = np.full((len(ys), 3), np.nan)
     ok = hits.hit
-    corners = np.asarray(vertices, np.float64)[np.asarray(faces)[hits.prim[ok]]]
     normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
     normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
     normal[np.einsum("nc,nc->n", normal, dirs[ok]) > 0] *= -1.0
