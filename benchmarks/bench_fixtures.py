@@ -20,6 +20,7 @@ from factory.fixtures.config import FixtureConfig
 from factory.fixtures.parts import box, scan_like, to_manifold
 from factory.fixtures.topdown import build_topdown
 from factory.objects.household import HOUSEHOLD, build_household_object
+from factory.objects.model import ObjectModel
 
 SIZES = tuple(int(v) for v in os.environ.get("BENCH_FIXTURE_FACES", "10000,100000,1000000").split(","))
 

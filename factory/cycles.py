@@ -301,7 +301,7 @@ class CyclesRenderer:
         return "CPU"
 
     def _add_surface(self, surface: "Surface", *, rng: np.random.Generator) -> None:
-        bpy, model, cfg = self.bpy, surface.model, self.cfg
+        bpy, model = self.bpy, surface.model
         faces = np.asarray(model.faces, np.int32)
         mesh = bpy.data.meshes.new(model.name or "mesh")
         mesh.vertices.add(len(model.vertices))

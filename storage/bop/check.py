@@ -372,7 +372,7 @@ class _Checker:
                 continue
             for path in sorted(sub_dir.iterdir()):
                 if path.name not in names and not path.name.startswith("."):
-                    self.fail(where, path, "layout", f"unexpected file (no such image or gt in scene_gt.json)")
+                    self.fail(where, path, "layout", "unexpected file (no such image or gt in scene_gt.json)")
 
     def check_image(self, scene_id: int, im_id: int, folder: Path, cam, gts, infos) -> None:
         where = f"scene {scene_id:06d} image {im_id:06d}"

@@ -5,7 +5,7 @@ import trimesh
 
 from factory.amodal import object_depth, silhouette_gt
 from factory.raycast import RayScene
-from tests.factory.render_helpers import CAMERA, H, K, W, mesh_model, object_surface, pixel_grid, pose, render
+from tests.factory.render_helpers import H, K, W, mesh_model, object_surface, pixel_grid, pose, render
 
 
 def ray_cast_depth(vertices_cam, faces, x_lo, y_lo, box_w, box_h):

@@ -60,7 +60,6 @@ def test_look_at_axes_are_opencv():
 
 
 def test_roll_turns_about_the_optical_axis():
-    K = intrinsics(CameraConfig())
     eye, target = np.array([0.3, -0.8, 0.9]), np.zeros(3)
     base, rolled = look_at(eye, target), look_at(eye, target, roll=0.3)
     np.testing.assert_allclose(base[2, :3], rolled[2, :3], atol=1e-12)  # same optical axis

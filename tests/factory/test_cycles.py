@@ -3,7 +3,6 @@ import dataclasses
 
 import numpy as np
 import pytest
-import trimesh
 
 from factory import cycles
 from factory.cameras import CameraConfig

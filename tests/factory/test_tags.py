@@ -3,10 +3,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from factory.config import ConfigError
-from factory.tags import (APRILTAG_FAMILIES, FAMILIES, DetectConfig, SheetTag, TagConfig, TagObservation, detect_tags,
-                          joint_pose, project, render_tag_view, render_tags_view, resolve_ambiguity, sticker_size,
-                          tag_bits, tag_corners, tag_image, tag_pose, tag_pose_candidates, tag_sheet)
+from factory.tags import (APRILTAG_FAMILIES, FAMILIES, DetectConfig, TagObservation, detect_tags, joint_pose, project,
+                          render_tag_view, render_tags_view, resolve_ambiguity, sticker_size, tag_bits, tag_corners,
+                          tag_image, tag_pose, tag_pose_candidates)
 
 # tag36h11 id 0 from the AprilTag library (tag36h11.c): its code and bit positions, for the official image
 APRILTAG_36H11_ID0 = 0x0000000D7E00984B
