@@ -21,6 +21,7 @@ from jobs.common import CONF_DIR, JobFailed, entry_point, stage_config
 from jobs.fanout import Cluster, ClusterConfig
 from storage.bop import (BopExportConfig, ExportLock, clear_partials, export_shard_from, plan_export,
                          prepare_dataset, utc_date)
+from storage.location import Location
 from storage.runstore import RunStore
 from storage.schema import use_codec_threads
 
@@ -44,7 +45,11 @@ def export(run_dir: str, out_dir: str, config: BopExportConfig, cluster: Cluster
         manifest = store.manifest()
     except (FileNotFoundError, ValueError) as exc:
         raise JobFailed(str(exc)) from None
-    root = Path(out_dir)
+    if cluster.mode == "ray" and not Location(out_dir).shared:
+        raise JobFailed(f"cluster=ray writes scenes from every node: out_dir must be a folder all nodes mount at the "
+                        f"same path, named as a file:// URL to say so (out_dir=file:///shared/bop); {out_dir} may "
+                        f"exist on this machine only. Or export with cluster=local on the machine holding out_dir")
+    root = Path(out_dir.removeprefix("file://"))
     root.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     try:
@@ -54,8 +59,8 @@ def export(run_dir: str, out_dir: str, config: BopExportConfig, cluster: Cluster
         raise JobFailed(str(exc)) from None
     try:
         cleared = clear_partials(root)
-        plan = plan_export(store, root, config)
         try:
+            plan = plan_export(store, root, config)
             prepare_dataset(store, root, config, plan)
         except (ValueError, FileNotFoundError) as exc:  # another run's dataset; a variant not committed
             raise JobFailed(str(exc)) from None

@@ -89,8 +89,9 @@ class StorageConfig:
 
     def identity(self) -> dict:
         """The keys that change decoded arrays (rgb as JPEG is other pixels) or which arrays a run
-        holds; codec and clevel do not."""
-        return {"rgb": self.rgb, "jpeg_quality": int(self.jpeg_quality), "channels": sorted(set(self.channels))}
+        holds; codec and clevel do not, nor jpeg_quality unless rgb is JPEG."""
+        quality = {"jpeg_quality": int(self.jpeg_quality)} if self.rgb == "jpeg" else {}
+        return {"rgb": self.rgb, **quality, "channels": sorted(set(self.channels))}
 
 
 @dataclass
@@ -134,8 +135,11 @@ class Settings:
         """What makes a run this run: stored in run.json and compared on resume."""
         run = dataclasses.asdict(self.run)
         del run["n_shards"]
-        return {"seed": self.seed, "run": run, "storage": self.storage.identity(),
-                **{key: dataclasses.asdict(getattr(self, key)) for key in ("objects", "deform", "scene", "camera", "render")}}
+        render = dataclasses.asdict(self.render)
+        if self.render.backend != "cycles":  # Cycles' options draw nothing in a run it does not render
+            del render["cycles"]
+        return {"seed": self.seed, "run": run, "storage": self.storage.identity(), "render": render,
+                **{key: dataclasses.asdict(getattr(self, key)) for key in ("objects", "deform", "scene", "camera")}}
 
 
 def settings_from(cfg: DictConfig) -> tuple[Settings, ClusterConfig]:
@@ -248,7 +252,8 @@ def shard_task(settings: Settings, shard_id: int, lock: dict | None = None) -> d
         try:
             record = writer.commit(seed=settings.seed, timings=timings, extra={"pid": os.getpid()})
         except FileExistsError:  # another attempt (a Ray retry racing an orphan) committed first
-            return {"shard_id": shard_id, "status": "skipped", "n_frames": 0, "record": store.shard_state(shard_id).record}
+            record = store.shard_state(shard_id).record
+            return {"shard_id": shard_id, "status": "skipped", "n_frames": record["n_frames"], "record": record}
         return {"shard_id": shard_id, "status": "committed", "n_frames": record["n_frames"], "record": digest(record),
                 "seconds": timings["total"], "write_seconds": record["timings"]["write"]}
     except Exception as exc:  # a deterministic failure: record it, let the other shards land
@@ -278,7 +283,7 @@ def generate(settings: Settings, cluster: ClusterConfig) -> dict:
         store.create_or_check(identity, seed=settings.seed,
                                          plan={"n_shards": settings.run.n_shards},
                                          package_version=importlib.metadata.version("poseforge"))
-    except RunConfigMismatch as exc:
+    except (RunConfigMismatch, ValueError) as exc:  # another config; a run store of another format
         raise JobFailed(str(exc)) from None
     try:
         lock = store.acquire_lock()
@@ -289,7 +294,7 @@ def generate(settings: Settings, cluster: ClusterConfig) -> dict:
     def heartbeat():
         if time.time() - last_beat[0] > HEARTBEAT_SECONDS:
             store.heartbeat(lock)
-            if ledger is not None:
+            if ledger is not None and store.holds_lock(lock):
                 ledger.write_index()
             last_beat[0] = time.time()
 
@@ -309,14 +314,15 @@ def generate(settings: Settings, cluster: ClusterConfig) -> dict:
             _require_all(workers.map(variant_chunk_task, todo, key=lambda a: f"{a[1]}/{a[2]}", desc="variants",
                                      unit="variant chunk", heartbeat=heartbeat), "variant chunk")
             _report_failed_variants(store.location, [m.obj_id for m in loaded.models])
-            orphaned = store.in_flight_at_index()
             ledger = ShardLedger(store, store.shard_states())
             ledger.write_index()
             outcome = workers.map(shard_task, ledger.tasks(settings_ref, lock), total=len(ledger.todo),
                                   key=lambda a: a[1], desc="shards", unit="shard", on_result=ledger.land,
                                   heartbeat=heartbeat)
-            ledger.write_index()
-            store.prune_attempts([*orphaned, *outcome.failed])
+            if store.holds_lock(lock):  # a driver that lost the run to another leaves the run's state alone
+                ledger.write_index()
+                store.prune_attempts({s.shard_id: s.record.get("attempt", "") for s in store.shard_states()
+                                      if s.state == "committed"})
     finally:
         store.release_lock(lock)
     states = store.shard_states()

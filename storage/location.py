@@ -98,8 +98,12 @@ class Location:
 
     @property
     def shared(self) -> bool:
-        """Can workers on other machines reach it? (memory:// and local paths cannot, by default.)"""
-        return not self.is_local and self.fs.protocol not in ("memory", ("memory",))
+        """Can workers on other machines reach it? An object store can; memory:// and a plain local path
+        cannot; a ``file://`` URL is the user's word that the folder is on a filesystem every node mounts
+        at the same path."""
+        if self.is_local:
+            return self.url.startswith("file://")
+        return self.fs.protocol not in ("memory", ("memory",))
 
     def path(self, relative: str = "") -> str:
         return f"{self.root}/{relative}".rstrip("/") if relative else self.root

@@ -14,7 +14,7 @@ import os
 import posixpath
 import socket
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -104,9 +104,7 @@ class RunStore:
         if not self.exists():
             raise FileNotFoundError(f"{self.location.url_of(schema.RUN_JSON)}: not a run directory (no run.json)")
         manifest = self.location.read_json(schema.RUN_JSON)
-        if manifest.get("format_version") != schema.FORMAT_VERSION:
-            raise ValueError(f"{self.url}: run format version {manifest.get('format_version')}, "
-                             f"this code reads {schema.FORMAT_VERSION}")
+        schema.check_format(manifest.get("format_version"), self.location.url_of(schema.RUN_JSON))
         return manifest
 
     def create_or_check(self, config: dict, *, seed: int, plan: dict, package_version: str) -> dict:
@@ -278,28 +276,19 @@ class RunStore:
                                                       "in_flight": sorted(in_flight), "committed": committed,
                                                       "failed": failed})
 
-    def in_flight_at_index(self) -> list[int]:
-        """The shards in flight when the last driver last wrote its index: where a killed driver's
-        orphans may have left attempts."""
-        try:
-            return list(self.location.read_json(schema.SHARD_INDEX)["in_flight"])
-        except FileNotFoundError:
-            return []
-
-    def prune_attempts(self, shard_ids: Iterable[int]) -> int:
-        """Remove the attempts of ``shard_ids`` that did not become their shard (failed, crashed,
-        or orphaned by a killed driver); the number removed. For the driver holding the lock, at
-        the end of its run. An orphan still writing on another node may leave chunks after this;
-        they are never read (only a commit record makes an attempt the shard)."""
+    def prune_attempts(self, committed: Mapping[int, str]) -> int:
+        """Remove every attempt that did not become its shard (failed, crashed before a Ray retry
+        committed another, orphaned by a killed driver), given ``committed`` (shard id -> the attempt
+        its commit record names); the number removed. One listing of the attempts, by the driver
+        holding the lock at the end of its run. An orphan still writing on another node may leave
+        chunks after this; they are never read (only a commit record makes an attempt the shard)."""
+        folder = posixpath.dirname(schema.shard_group(0, "attempt"))
+        keep = {posixpath.basename(schema.shard_group(shard_id, attempt)) for shard_id, attempt in committed.items()}
         removed = 0
-        for shard_id in sorted(set(shard_ids)):
-            commit = schema.shard_commit(shard_id)
-            keep = self.location.read_json(commit).get("attempt", "") if self.location.exists(commit) else ""
-            folder, kept = posixpath.split(schema.shard_group(shard_id, keep))
-            for name in self.location.listdir(folder, prefix=f"{shard_id:06d}-"):
-                if name != kept:
-                    self.location.remove(f"{folder}/{name}")
-                    removed += 1
+        for name in self.location.listdir(folder):
+            if name not in keep:
+                self.location.remove(f"{folder}/{name}")
+                removed += 1
         return removed
 
     def committed_shards(self) -> list[int]:

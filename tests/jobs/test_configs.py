@@ -46,3 +46,20 @@ def test_every_primary_config_composes(config_name):
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         cfg = compose(config_name=config_name)
     assert cfg is not None
+
+
+def identity_of(*overrides: str) -> dict:
+    from jobs.generate import settings_from
+
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose(config_name="generate", overrides=list(overrides))
+    return settings_from(cfg)[0].identity()
+
+
+def test_keys_that_draw_nothing_stay_out_of_a_runs_identity():
+    """A resume is refused only for keys that change what the run holds: Cycles' options under the
+    default backend and the JPEG quality of a PNG store are not among them."""
+    assert identity_of("render.cycles.samples=64") == identity_of()
+    assert identity_of("storage.rgb=png", "storage.jpeg_quality=80") == identity_of("storage.rgb=png")
+    assert identity_of("storage.jpeg_quality=80") != identity_of()
+    assert identity_of("storage.clevel=9") == identity_of()

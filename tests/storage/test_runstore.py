@@ -147,6 +147,5 @@ def test_prune_keeps_only_the_attempt_that_became_the_shard(tmp_path):
     for attempt in ("00000001-aaaa", "00000002-bbbb"):
         store.location.write_bytes(f"{schema.shard_group(1, attempt)}/zarr.json", b"{}")
         store.location.write_bytes(f"{schema.shard_group(2, attempt)}/zarr.json", b"{}")
-    store.location.write_json(schema.shard_commit(1), {"shard_id": 1, "attempt": "00000002-bbbb"})
-    assert store.prune_attempts([1, 2]) == 3
+    assert store.prune_attempts({1: "00000002-bbbb"}) == 3
     assert store.location.listdir("attempts") == ["000001-00000002-bbbb.zarr"]
