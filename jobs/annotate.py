@@ -28,7 +28,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig
 
 from factory.annotate import (ON_PHASES, AnnotateConfig, Body, FixtureSpec, accuracy, accuracy_plots, annotate, check_tag_sizes,
-                              check_tag_size_by_depth, depth_differences, render_gt, tag_depth_ratios)
+                              check_tag_size_by_depth, depth_differences, render_gt, tag_depth_ratios, undistort)
 from factory.config import ConfigError
 from factory.fixtures.parts import mesh_sha256
 from factory.objects.household import HOUSEHOLD, build_household_object
@@ -113,6 +113,18 @@ def _out_dir(path: str) -> Path:
     return out
 
 
+def pinhole_image(rec, index: int) -> np.ndarray:
+    """Frame ``index``'s image as a pinhole camera with the same K sees it."""
+    cam = rec.cameras[index]
+    return undistort(rec.image(index), cam.K, cam.dist)
+
+
+def pinhole_depth(rec, index: int):
+    """Frame ``index``'s depth (metres) undistorted (nearest neighbour: no depth invented at edges); None without."""
+    depth, cam = rec.depth(index), rec.cameras[index]
+    return None if depth is None else undistort(depth, cam.K, cam.dist, nearest=True)
+
+
 def _bop_image_bytes(rec, index: int, image: np.ndarray, depth):
     """(rgb extension, rgb bytes, depth bytes or None) for the split: the recorded files as they
     are, re-encoded (PNG) only where undistortion changed them."""
@@ -135,7 +147,7 @@ def detect_recording(rec, tags: DetectConfig) -> tuple:
     detections, unreadable = [], {}
     for i in range(len(rec.frames)):
         try:
-            image = rec.image(i)
+            image = pinhole_image(rec, i)
         except ConfigError:  # intrinsics for another image size: the whole recording is wrong
             raise
         except (ValueError, FileNotFoundError) as exc:
@@ -171,7 +183,7 @@ def run_annotation(cfg: AnnotateJob) -> dict:
     ratios = []
     for j, i in enumerate(usable):
         if rec.depth_paths[i] is not None and result.phases[j] == "fixture_on":
-            ratios += tag_depth_ratios(result.frame_poses[j], specs, rec.depth(i), rec.cameras[i].K)
+            ratios += tag_depth_ratios(result.frame_poses[j], specs, pinhole_depth(rec, i), rec.cameras[i].K)
     check_tag_size_by_depth(ratios, [s.name for s in specs], cfg.annotate)
 
     objects = [(k, o) for k, f in enumerate(fixtures) for o in f.spec.objects]
@@ -180,14 +192,14 @@ def run_annotation(cfg: AnnotateJob) -> dict:
     scene_camera, scene_gt, scene_gt_info, frames_record, depth_diffs = {}, {}, {}, {}, []
     try:
         for j, i in enumerate(usable):
-            cam, T_cam, depth = rec.cameras[i], result.T_cam_obj[j], rec.depth(i)
+            cam, T_cam, depth = rec.cameras[i], result.T_cam_obj[j], pinhole_depth(rec, i)
             bodies = [Body(fixtures[k].models[o.key].vertices, fixtures[k].models[o.key].faces, T_cam[o.key]) for k, o in objects]
             occluders = [Body(np.asarray(f.mesh.vertices), np.asarray(f.mesh.faces), _T_cam_base(rec, i) @ r.T_base_frame)
                          for f, r in zip(fixtures, result.fixtures)] if result.phases[j] in ON_PHASES else []
             gt = render_gt(bodies, occluders, [o.obj_id for _, o in objects], cam.K, cam.width, cam.height,
                            captured=depth, delta=cfg.annotate.visib_delta_mm * 1e-3)
             depth_diffs.append(None if depth is None else depth_differences(gt, [o.key for _, o in objects], depth))
-            ext, rgb_bytes, depth_bytes = _bop_image_bytes(rec, i, rec.image(i), depth)
+            ext, rgb_bytes, depth_bytes = _bop_image_bytes(rec, i, pinhole_image(rec, i), depth)
             write_atomic(scene / "rgb" / f"{i:06d}{ext}", rgb_bytes)
             if depth_bytes is not None:
                 write_atomic(scene / "depth" / f"{i:06d}.png", depth_bytes)

@@ -15,9 +15,9 @@ Layout (frames are named by a stem, ``000000`` ..., the same stem in every folde
     REC/truth.json      optional (simulated recordings): {"T_cam_obj": {"000000": {object key:
                         4 x 4}}, "T_base_obj": {object key: 4 x 4}} for the accuracy report
 
-Images are undistorted (OpenCV, the same K) on reading when the camera has a distortion;
-everything downstream is pinhole. Errors name the file and the frame (``ConfigError``, key
-``recording``).
+Images and depth are returned as recorded; where the camera has a distortion the caller
+undistorts them (``factory.annotate.undistort``, OpenCV, the same K) so that everything downstream
+is pinhole. Errors name the file and the frame (``ConfigError``, key ``recording``).
 """
 from __future__ import annotations
 
@@ -28,7 +28,7 @@ from typing import Optional
 
 import numpy as np
 
-from factory.annotate import PHASES, undistort
+from factory.annotate import PHASES
 from factory.config import ConfigError
 from storage.fixtures import rigid_matrix
 from storage.images import encode_image, read_image
@@ -103,16 +103,16 @@ class Recording:
     truth: Optional[list]
 
     def image(self, index: int) -> np.ndarray:
-        """The image of frame ``index`` as read (grey or RGB), undistorted."""
+        """The image of frame ``index`` as recorded (grey or RGB)."""
         cam = self.cameras[index]
         image = read_image(self.rgb_paths[index])
         if image.shape[:2] != (cam.height, cam.width):
             _fail(f"{self.rgb_paths[index]}: image is {image.shape[1]} x {image.shape[0]} px, camera.json says "
                   f"{cam.width} x {cam.height} (intrinsics for another image size?)")
-        return undistort(image, cam.K, cam.dist)
+        return image
 
     def depth(self, index: int) -> Optional[np.ndarray]:
-        """(H, W) float32 z-depth of frame ``index`` in metres (0 = missing), undistorted; None without."""
+        """(H, W) float32 z-depth of frame ``index`` in metres (0 = missing), as recorded; None without."""
         path = self.depth_paths[index]
         if path is None:
             return None
@@ -120,8 +120,7 @@ class Recording:
         raw = read_image(path)
         if raw.ndim != 2 or raw.dtype != np.uint16 or raw.shape != (cam.height, cam.width):
             _fail(f"{path}: depth must be a {cam.width} x {cam.height} uint16 image, got {raw.dtype} {raw.shape[::-1]}")
-        depth = raw.astype(np.float32) * np.float32(cam.depth_scale / 1000.0)
-        return undistort(depth, cam.K, cam.dist, nearest=True)
+        return raw.astype(np.float32) * np.float32(cam.depth_scale / 1000.0)
 
 
 def open_recording(root: str | Path) -> Recording:

@@ -3,6 +3,7 @@ import json
 import numpy as np
 import pytest
 
+from factory.annotate import undistort
 from factory.config import ConfigError
 from storage.recordings import CameraInfo, open_recording, write_frame, write_recording
 
@@ -31,11 +32,13 @@ def test_round_trip_of_images_depth_poses_phases_truth(tmp_path):
     assert rec.image(0).shape == (120, 160, 3)
 
 
-def test_distortion_is_undone_on_reading(tmp_path):
+def test_images_are_read_as_recorded_and_undistort_moves_all_but_the_centre(tmp_path):
     rec = open_recording(recording(tmp_path, dist=np.array([-0.3, 0.1, 0, 0, 0])))
-    raw = open_recording(recording(tmp_path / "plain"))
-    assert not np.array_equal(rec.image(0), raw.image(0))
-    assert rec.depth(0)[60, 80] == raw.depth(0)[60, 80]  # the centre does not move
+    plain = open_recording(recording(tmp_path / "plain"))
+    cam = rec.cameras[0]
+    assert np.array_equal(rec.image(0), plain.image(0)) and np.array_equal(rec.depth(0), plain.depth(0))
+    assert not np.array_equal(undistort(rec.image(0), cam.K, cam.dist), plain.image(0))
+    assert undistort(rec.depth(0), cam.K, cam.dist, nearest=True)[60, 80] == plain.depth(0)[60, 80]
 
 
 @pytest.mark.parametrize("edit,message", [
