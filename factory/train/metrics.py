@@ -177,22 +177,25 @@ VISIB_GT_MIN = 0.1  # BOP: ground truths less visible than this are not targets
 
 
 def bop_symmetries(entry: ObjectEntry, step: float = SYM_DISC_STEP) -> np.ndarray:
-    """(S, 4, 4) float64 metres: the identity, the discrete symmetries and, for a continuous one,
-    ``ceil(pi / step)`` rotations about its axis through its offset composed with each discrete
-    one (``bop_toolkit.misc.get_symmetry_transformations``). Two or more continuous axes (a
-    sphere) are sampled on their first axis only, as BOP does."""
+    """(S, 4, 4) float64 metres: the identity, the discrete symmetries and, for each continuous
+    axis, ``ceil(pi / step)`` rotations about it through its offset, composed with each discrete
+    one (``bop_toolkit.misc.get_symmetry_transformations``: the rotations of every continuous axis
+    are listed one axis after another, not composed across axes)."""
     discrete = [np.eye(4)] + [np.asarray(T, np.float64) for T in entry.symmetries_discrete]
     if not entry.symmetries_continuous:
         return np.stack(discrete)
-    sym = entry.symmetries_continuous[0]
-    axis = np.asarray(sym["axis"], np.float64)
-    offset = np.asarray(sym.get("offset", (0.0, 0.0, 0.0)), np.float64)
     n = int(np.ceil(np.pi / step))
-    R = Rotation.from_rotvec(np.outer(2 * np.pi * np.arange(n) / n, axis / np.linalg.norm(axis))).as_matrix()
-    C = np.tile(np.eye(4), (n, 1, 1))
-    C[:, :3, :3] = R
-    C[:, :3, 3] = offset - R @ offset
-    return np.einsum("cij,djk->cdik", C, np.stack(discrete)).reshape(-1, 4, 4)
+    angles = 2 * np.pi * np.arange(n) / n
+    continuous = [np.eye(4)[None]]
+    for sym in entry.symmetries_continuous:
+        axis = np.asarray(sym["axis"], np.float64)
+        offset = np.asarray(sym.get("offset", (0.0, 0.0, 0.0)), np.float64)
+        R = Rotation.from_rotvec(np.outer(angles[1:], axis / np.linalg.norm(axis))).as_matrix()
+        C = np.tile(np.eye(4), (n - 1, 1, 1))
+        C[:, :3, :3] = R
+        C[:, :3, 3] = offset - R @ offset
+        continuous.append(C)
+    return np.einsum("cij,djk->cdik", np.concatenate(continuous), np.stack(discrete)).reshape(-1, 4, 4)
 
 
 def _pose_pairs(T_est: np.ndarray, T_gt: np.ndarray, points: np.ndarray, syms: np.ndarray):

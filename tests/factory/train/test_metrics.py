@@ -146,6 +146,27 @@ def test_mssd_of_a_cylinder_ignores_the_spin_about_its_axis():
     assert mssd_mm(spun, T_gt, cylinder.points, syms[:1]) > 30.0
 
 
+def test_every_continuous_axis_is_sampled_as_bop_does():
+    """Two continuous axes (a sphere's x and z): each axis' rotations are listed, one after the
+    other, so a spin about either costs nothing beyond the grid (a first-axis-only sampling
+    would charge the spin about x in full)."""
+    u = np.linspace(0, np.pi, 9)[1:-1]
+    v = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+    sphere = 0.05 * np.stack([np.outer(np.sin(u), np.cos(v)).ravel(), np.outer(np.sin(u), np.sin(v)).ravel(),
+                              np.repeat(np.cos(u), len(v))], axis=1)
+    axes = ({"axis": [0.0, 0.0, 1.0], "offset": [0.0, 0.0, 0.0]}, {"axis": [1.0, 0.0, 0.0], "offset": [0.0, 0.0, 0.0]})
+    entry = entry_of(sphere, symmetries_continuous=axes)
+    syms = bop_symmetries(entry)
+    n = int(np.ceil(np.pi / 0.01))
+    assert len(syms) == 2 * n - 1  # the identity once, then each axis' other n - 1 rotations
+    T_gt = pose([0.0, 0.0, 0.0], [0.0, 0.0, 0.5])
+    step_arc_mm = 0.05 * np.pi / n * 1e3
+    for rotvec in ([0.0, 0.0, 1.2345], [1.2345, 0.0, 0.0]):
+        T_est = T_gt @ pose(rotvec, [0.0, 0.0, 0.0])
+        assert mssd_mm(T_est, T_gt, entry.points, syms) <= step_arc_mm + 1e-9
+        assert mssd_mm(T_est, T_gt, entry.points, syms[:1]) > 40.0
+
+
 def test_bop_scores_average_recall_over_the_thresholds_and_match_by_score():
     box = entry_of(corners(0.05, 0.03, 0.1))
     D = box.diameter
