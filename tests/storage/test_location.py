@@ -1,5 +1,7 @@
 """Location on a local path and on S3 (a moto server on 127.0.0.1): records, exclusive create,
 listings that see other processes' writes, zarr stores."""
+import multiprocessing
+import os
 import subprocess
 import sys
 import uuid
@@ -51,6 +53,30 @@ def test_create_is_exclusive(location):
     assert location.create_json("driver/00000001.json", {"pid": 1})
     assert not location.create_json("driver/00000001.json", {"pid": 2})
     assert location.read_json("driver/00000001.json") == {"pid": 1}
+
+
+def _create_after(barrier, url: str, relative: str, results) -> None:
+    location = Location(url)
+    barrier.wait()
+    results.put(location.create_json(relative, {"pid": os.getpid()}))
+
+
+@pytest.mark.slow
+def test_concurrent_creates_have_one_winner(location):
+    """Drivers started in the same moment: processes released together by a barrier race for one
+    lock file; exactly one creates it (a check-then-write would let several through)."""
+    ctx = multiprocessing.get_context("spawn")
+    n = 4
+    barrier, results = ctx.Barrier(n), ctx.Queue()
+    workers = [ctx.Process(target=_create_after, args=(barrier, location.url, "driver/00000001.json", results))
+               for _ in range(n)]
+    for worker in workers:
+        worker.start()
+    won = [results.get(timeout=120) for _ in workers]
+    for worker in workers:
+        worker.join(timeout=60)
+    assert won.count(True) == 1, won
+    assert location.read_json("driver/00000001.json")["pid"] in {w.pid for w in workers}
 
 
 def test_listing_sees_what_other_processes_write_and_remove(location):
