@@ -6,7 +6,7 @@ World frame: the table top is z = 0, z up; it is the recording's base (``T_base_
 camera -> world). Fixtures stand in a row along x. Per view (a distance / elevation pair and an
 azimuth) the frames are ``n_on`` fixture-on, ``n_off`` fixture-off and ``n_reattached``
 re-attached; taking the fixture off may move its objects by a small random rigid motion
-(``removal_mm`` / ``removal_deg``, about the vertical through the object), which they keep
+(``removal_mm`` / ``removal_deg``, a turn about the vertical through the fixture frame's origin), which they keep
 (the re-attached fixture sits on them where they are now). The truth is ``T_cam_obj`` of every
 frame and object.
 

@@ -106,7 +106,9 @@ class Cluster:
 
         ``items`` is consumed lazily (a generator of 20 000 shards costs the window, not the
         list); ``key(args)`` names a unit in failure results. ``on_result`` sees every result
-        (failures included) as it lands; ``heartbeat`` is called at least every 10 s."""
+        (failures included) as it lands; ``heartbeat`` is called at least every 10 s while Ray tasks
+        run, and between tasks in serial mode (so a serial task longer than the lock's staleness
+        limit lets a driver on another host take the run: use serial mode for debugging)."""
         items = list(items) if total is None else items
         total = len(items) if total is None else total
         outcome, start = Outcome(), time.perf_counter()

@@ -264,7 +264,7 @@ def depth_from_stored(stored: np.ndarray) -> np.ndarray:
 
 
 XYZ_LEVELS = 65534  # coded value = 1 + round(XYZ_LEVELS * normalised), 0 = no value
-XYZ_RESOLUTION_M = 0.5 * 0.5 / XYZ_LEVELS  # half a step for objects up to 0.5 m across (2.5e-6 m x size / 0.5 m)
+XYZ_RESOLUTION_M = 0.5 * 0.5 / XYZ_LEVELS  # half a step (3.8e-6 m) for objects up to 0.5 m across; less when smaller
 
 
 def xyz_scale(lo_mm: np.ndarray, size_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
