@@ -21,6 +21,7 @@ from scipy.spatial.transform import Rotation
 
 from factory import amodal
 from factory.config import ConfigError, require
+from factory.fixtures.parts import object_keys
 from factory.frame import InstanceGT
 from factory.gt import bbox_from_corners, visib_fraction
 from factory.tags import PoseCandidate, TagObservation, joint_pose, resolve_ambiguity
@@ -100,8 +101,7 @@ class FixtureSpec:
         tags = tuple(FixtureTag(t["family"], int(t["id"]), float(t["size_mm"]) * 1e-3, np.asarray(t["T_frame_tag"], float))
                      for t in record["tags"])
         first = record["tags"][0]
-        ids = [int(o["obj_id"]) for o in record["objects"]]
-        keys = [str(i) if ids.count(i) == 1 else f"{i}#{k}" for k, i in enumerate(ids)]
+        keys = object_keys(o["obj_id"] for o in record["objects"])
         spin = [np.asarray(s["axis"], float) for s in record.get("symmetry", {}).get("continuous", [])]
         objects = []
         for key, o in zip(keys, record["objects"]):
