@@ -15,7 +15,6 @@ import os
 import sys
 import time
 import traceback
-import uuid
 from dataclasses import dataclass, field
 from typing import List
 
@@ -42,7 +41,8 @@ from jobs.fanout import Cluster, ClusterConfig
 from storage.location import Location
 from storage.objects_store import (StoredObject, object_done, stored_object_ids, variant_chunk_done,
                                    write_canonical, write_variant_chunk)
-from storage.schema import CODECS, DEFAULT_JPEG_QUALITY, DEFAULT_RGB, OPTIONAL_CHANNELS, RGB_ENCODINGS, use_codec_threads
+from storage.schema import (CODECS, DEFAULT_JPEG_QUALITY, DEFAULT_RGB, OPTIONAL_CHANNELS, RGB_ENCODINGS, new_attempt,
+                            use_codec_threads)
 from storage.runstore import (RunConfigMismatch, RunLocked, RunStore, ShardState, digest, record_sweep,
                               sweep_point_name)
 from storage.shards import ShardWriter
@@ -229,7 +229,7 @@ def shard_task(settings: Settings, shard_id: int, lock: dict | None = None) -> d
     try:
         if shard_id in settings.fail_shards:
             raise InjectedFailure(f"shard {shard_id} failed on purpose (debug.fail_shards)")
-        attempt = f"{lock['epoch'] if lock else 0:08d}-{uuid.uuid4().hex[:12]}"
+        attempt = new_attempt(lock["epoch"] if lock else 0)
         targets, distractors, cache = _scene_inputs(settings)
         camera = settings.camera
         n_frames = settings.run.scenes_per_shard * camera.n_views

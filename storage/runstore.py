@@ -306,10 +306,7 @@ class RunStore:
         committed = [s for s in states if s.state == "committed"]
         frames = sum(int(s.record["n_frames"]) for s in committed)
         seconds = sum(float(s.record["seconds"]) for s in committed)
-        if all("bytes" in s.record for s in committed):
-            size = sum(int(s.record["bytes"]) for s in committed)
-        else:  # a run made before commit records carried their size
-            size = self.location.size_of("shards")
+        size = sum(int(s.record["bytes"]) for s in committed)
         return {
             "run": self.url,
             "shards": len(states),

@@ -10,7 +10,6 @@ Run directory::
     objects/<obj_id:06d>.zarr          canonical model + variants (n_variants, V, 3) of one object
     objects/<obj_id:06d>.commit.json   canonical model written (last)
     objects/<obj_id:06d>.variants/<chunk:04d>.json   a chunk of variants written, with their stats
-    shards/<shard:06d>.zarr            frames of one shard (one frame per chunk), runs made before attempts
     attempts/<shard:06d>-<attempt>.zarr   frames of one attempt at a shard; the commit record names the one
                                        that became the shard (others are orphans, never read)
     shards/<shard:06d>.commit.json     commit record (frame count, checksums, seed, timings, attempt), written
@@ -20,6 +19,7 @@ Run directory::
 """
 from __future__ import annotations
 
+import uuid
 import warnings
 from dataclasses import dataclass
 from typing import Callable, Mapping, Optional
@@ -73,9 +73,14 @@ def variant_chunk_commit(obj_id: int, chunk: int) -> str:
     return f"objects/{obj_id:06d}.variants/{chunk:04d}.json"
 
 
-def shard_group(shard_id: int, attempt: str | None = None) -> str:
-    """The zarr group of ``attempt`` at a shard (None: the single group of a run made before attempts)."""
-    return f"shards/{shard_id:06d}.zarr" if attempt is None else f"attempts/{shard_id:06d}-{attempt}.zarr"
+def shard_group(shard_id: int, attempt: str) -> str:
+    """The zarr group of ``attempt`` at a shard; its commit record names the attempt that is the shard."""
+    return f"attempts/{shard_id:06d}-{attempt}.zarr"
+
+
+def new_attempt(epoch: int) -> str:
+    """A fresh attempt name, ``<driver epoch>-<random>``: unique across retries, orphans and nodes."""
+    return f"{epoch:08d}-{uuid.uuid4().hex[:12]}"
 
 
 def shard_commit(shard_id: int) -> str:

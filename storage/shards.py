@@ -78,8 +78,8 @@ WRITE_BLOCK = 8  # frames the writer gathers per zarr call (zarr's per-call cost
 class ShardWriter:
     """Writes one attempt at a shard under its own prefix (``schema.shard_group(shard_id, attempt)``);
     its commit record is created exclusively, so one attempt becomes the shard and a late orphan
-    can neither interleave chunks with it nor replace it. Without ``attempt`` (runs made before
-    attempts) anything at the shard's single path is removed first."""
+    can neither interleave chunks with it nor replace it. Without ``attempt`` a fresh one of epoch 0
+    (``schema.new_attempt``) is used."""
 
     def __init__(self, location: Location, shard_id: int, n_frames: int, height: int, width: int,
                  attrs: dict[str, Any] | None = None, codec: str = schema.DEFAULT_CODEC,
@@ -92,14 +92,11 @@ class ShardWriter:
         the optional channels to store (``schema.OPTIONAL_CHANNELS``; ``storage.channels``)."""
         self.location, self.shard_id, self.n_frames = location, shard_id, n_frames
         self.height, self.width, self.codec, self.clevel = height, width, codec, clevel
-        self.attempt = attempt
+        self.attempt = schema.new_attempt(0) if attempt is None else attempt
         self.channels = schema.stored_channels(channels)
         self.normalisation: dict[int, dict] = {}
         self._given_normalisation = normalisation
-        self.path = schema.shard_group(shard_id, attempt)
-        if attempt is None:
-            location.remove(schema.shard_commit(shard_id))
-            location.remove(self.path)
+        self.path = schema.shard_group(shard_id, self.attempt)
         self.group = zarr.open_group(location.zarr_store(self.path), mode="w")
         self.group.attrs.update({"format_version": schema.FORMAT_VERSION, "shard_id": shard_id,
                                  "n_frames": n_frames, "height": height, "width": width,
@@ -210,9 +207,6 @@ class ShardWriter:
                   "array_bytes": {c.name: self.location.size_of(f"{self.path}/{c.name}") for c in self.channels},
                   "timings": {**(timings or {}), "write": self.write_seconds}, **(extra or {})}
         self.location.remove(schema.shard_failure(self.shard_id))
-        if self.attempt is None:
-            self.location.write_json(schema.shard_commit(self.shard_id), record)
-            return record
         record["attempt"] = self.attempt
         if not self.location.create_json(schema.shard_commit(self.shard_id), record):
             raise FileExistsError(f"{self.location.url_of(schema.shard_commit(self.shard_id))}: shard {self.shard_id} "
@@ -228,9 +222,9 @@ class ShardReader:
     def __init__(self, location: Location, shard_id: int):
         commit = schema.shard_commit(shard_id)
         if not location.exists(commit):
-            raise FileNotFoundError(f"{location.url_of(schema.shard_group(shard_id))}: shard {shard_id} is not committed")
+            raise FileNotFoundError(f"{location.url_of(commit)}: shard {shard_id} is not committed")
         self.record = location.read_json(commit)
-        path = schema.shard_group(shard_id, self.record.get("attempt"))
+        path = schema.shard_group(shard_id, self.record["attempt"])
         self.group = zarr.open_group(location.zarr_store(path, read_only=True), mode="r")
         schema.check_format(self.group.attrs.get("format_version"), location.url_of(path))
         self.shard_id = shard_id

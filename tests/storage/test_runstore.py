@@ -99,11 +99,12 @@ def test_a_new_epoch_revokes_every_worker_of_the_old_one_on_any_host(tmp_path):
 def test_status_counts_states(tmp_path):
     store = RunStore(str(tmp_path))
     store.create_or_check({"x": 1}, seed=0, plan={"n_shards": 3}, package_version="0")
-    store.location.write_json("shards/000000.commit.json", {"n_frames": 10, "timings": {"total": 2.0}})
+    store.location.write_json("shards/000000.commit.json", {"n_frames": 10, "bytes": 700, "timings": {"total": 2.0}})
     store.record_failure(2, "ValueError: broken mesh", "Traceback ...", 0.5)
     status = store.status()
     assert status["committed"] == 1 and status["failed"] == {2: "ValueError: broken mesh"}
     assert status["pending"] == [1] and status["frames"] == 10 and status["frames_per_task_second"] == 5.0
+    assert status["bytes"] == 700
 
 
 def commit(store, shard_id, size=100):

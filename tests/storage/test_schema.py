@@ -81,7 +81,7 @@ def schema_frame():
 def test_every_channel_is_written_checksummed_and_read_back(run):
     location = Location(run.url)
     reader = ShardReader(location, 0)
-    group = zarr.open_group(location.path(schema.shard_group(0)), mode="r")
+    group = reader.group
     for channel in schema.FRAME_CHANNELS:
         array = group[channel.name]
         assert array.dtype == np.dtype(channel.spec.dtype) and array.shape[0] == len(reader), channel.name

@@ -10,6 +10,12 @@ from storage.shards import (ShardReader, ShardWriter, format_megabytes, megabyte
 from tests.storage.synthetic_frames import NORMALISATION, random_frame
 
 
+
+def stored_group(location: Location, shard_id: int, mode: str = "r") -> zarr.Group:
+    """A committed shard's zarr group, found as readers find it: through its commit record."""
+    attempt = location.read_json(schema.shard_commit(shard_id))["attempt"]
+    return zarr.open_group(location.path(schema.shard_group(shard_id, attempt)), mode=mode)
+
 def write_shard(location, shard_id, frames, commit=True, rgb="png", channels=schema.OPTIONAL_CHANNELS):
     writer = ShardWriter(location, shard_id, len(frames), *frames[0].shape, normalisation=NORMALISATION, rgb=rgb,
                          channels=channels)
@@ -38,7 +44,7 @@ def test_round_trip_through_reader_and_plain_zarr(tmp_path):
         assert back.instances[0].bbox_obj == (1, 2, 3, 4)
     assert reader.scene_index(3) == 1 and reader.view_index(3) == 1
     # the documented schema, read with plain zarr
-    group = zarr.open_group(str(tmp_path / schema.shard_group(3)), mode="r")
+    group = stored_group(Location(str(tmp_path)), 3)
     assert group.attrs["format_version"] == schema.FORMAT_VERSION
     assert group["rgb"].shape == (4, 24, 32, 3) and group["rgb"].chunks == (1, 24, 32, 3)
     assert group["depth"].dtype == np.uint16 and group["instances/T_m2c"].shape == (12, 4, 4)
@@ -80,7 +86,7 @@ def test_xyz_without_a_normalisation_is_refused(tmp_path):
 def test_a_shard_of_another_format_version_is_refused_by_name(tmp_path):
     location = Location(str(tmp_path))
     write_shard(location, 0, [random_frame(np.random.default_rng(7))])
-    group = zarr.open_group(str(tmp_path / schema.shard_group(0)), mode="r+")
+    group = stored_group(location, 0, mode="r+")
     group.attrs["format_version"] = 1
     with pytest.raises(ValueError, match="format version 1 .*xyz as float32.*reads 2"):
         ShardReader(location, 0)
@@ -133,7 +139,7 @@ def test_codec_changes_bytes_at_rest_but_not_checksums(tmp_path):
         for i, frame in enumerate(frames):
             writer.add(frame, scene_index=0, view_index=i)
         records[codec] = writer.commit(seed=0)
-        blosc = zarr.open_group(str(tmp_path / codec / schema.shard_group(0)), mode="r")["instance"].metadata.codecs[-1]
+        blosc = stored_group(location, 0)["instance"].metadata.codecs[-1]
         assert blosc.cname.value == codec
         assert ShardReader(location, 0).checksums() == records[codec]["checksums"]
     assert records["lz4"]["checksums"] == records["zstd"]["checksums"]
@@ -164,7 +170,7 @@ def test_optional_channels_are_stored_only_when_asked(tmp_path):
     assert schema.OPTIONAL_CHANNELS and set(record["checksums"]) == required | {f"instances/{n}" for n in
                                                                                  schema.INSTANCE_ARRAYS}
     assert set(record["array_bytes"]) == required
-    group = zarr.open_group(str(tmp_path / schema.shard_group(0)), mode="r")
+    group = stored_group(location, 0)
     reader = ShardReader(location, 0)
     assert {c.name for c in reader.channels} == required and reader.checksums() == record["checksums"]
     for name in schema.OPTIONAL_CHANNELS:
