@@ -4,24 +4,32 @@ Targets: the household set, drawn with replacement; distractors: pybullet_data m
 primitives, rescaled to a 6-15 cm diameter. Each scene is dropped twice, identically: with a
 cold ``ShapeCache`` (collision geometry computed from the meshes, the first scene of a task:
 the baseline) and with a warm one (every later scene of a task). Target: < 2 s per scene.
-The 20 + 10 piles (BENCH_PHYSICS_PILES, default 10) print the distribution of steps and
-seconds, and are dropped again with a lower step cap (BENCH_PHYSICS_CAP, default 1200 of
-2400): which rest states it would change and how many bodies it would drop as not settled.
+The 20 + 10 piles (BENCH_PHYSICS_PILES, default 10) are dropped under the defaults (the
+baseline) and under scene=bop_pbr's physics, in the same run: the distribution of seconds and
+steps, bodies kept, interpenetration and a rest check (1 s more simulated from the final state).
 """
 from __future__ import annotations
 
 import os
 import time
+from pathlib import Path
 
 import numpy as np
+from omegaconf import OmegaConf
 
 from factory.objects.distractors import distractor_objects
 from factory.objects.household import household_objects
-from factory.physics import BodySpec, PhysicsConfig, ShapeCache, drop
+from factory.physics import BodySpec, DropSimulation, PhysicsConfig, ShapeCache, drop
 from factory.rng import derive_rng
 
-N_PILES = int(os.environ.get("BENCH_PHYSICS_PILES", "10"))  # 20 + 10 scenes, with and without the recipe's cap
-LOWER_CAP = int(os.environ.get("BENCH_PHYSICS_CAP", "1200"))  # a lower physics.max_steps, to see what it would change
+N_PILES = int(os.environ.get("BENCH_PHYSICS_PILES", "10"))  # 20 + 10 piles, under the defaults and the recipe
+REST_CHECK_STEPS = 240  # 1 s simulated after the drop stopped
+RECIPE = Path(__file__).resolve().parents[1] / "conf" / "scene" / "bop_pbr.yaml"
+
+
+def recipe_physics() -> PhysicsConfig:
+    """The physics of ``scene=bop_pbr``: the defaults with that file's ``physics`` keys."""
+    return PhysicsConfig(**OmegaConf.to_container(OmegaConf.load(RECIPE)).get("physics", {}))
 
 
 def scene_bodies(targets, distractors, n_targets: int, n_distractors: int, *, rng: np.random.Generator) -> list[BodySpec]:
@@ -36,8 +44,8 @@ def scene_bodies(targets, distractors, n_targets: int, n_distractors: int, *, rn
     return bodies
 
 
-def run_case(targets, distractors, n_targets: int, n_distractors: int, cfg: PhysicsConfig, n_scenes: int) -> list:
-    """Drop ``n_scenes`` scenes cold and warm; prints the figures, returns the warm results."""
+def run_case(targets, distractors, n_targets: int, n_distractors: int, cfg: PhysicsConfig, n_scenes: int) -> None:
+    """Drop ``n_scenes`` scenes cold and warm; prints the figures."""
     warm_cache = ShapeCache()
     cold_s, warm_s, geometry_s, results = [], [], [], []
     for scene in range(n_scenes):
@@ -74,17 +82,41 @@ def run_case(targets, distractors, n_targets: int, n_distractors: int, cfg: Phys
           f"p90 {int(np.percentile(steps, 90))}, max {max(steps)}", flush=True)
     for result in results:
         print(f"    {result.summary()}", flush=True)
-    return results
 
 
-def compare_rest_states(full: list, capped: list, cap: int) -> None:
-    """Which scenes a lower step cap changed: those that had not settled by it; the rest are byte-identical."""
-    same = [np.array_equal(a.poses, b.poses) and np.array_equal(a.kept, b.kept) for a, b in zip(full, capped)]
-    later = [a.steps > cap for a in full]
-    print(f"    max_steps={cap}: {sum(same)} of {len(same)} scenes byte-identical (rest poses and kept bodies); "
-          f"the {len(same) - sum(same)} changed are those needing more than {cap} steps: {same == [not x for x in later]}; "
-          f"bodies they drop as not settled: {sum(int(b.kept.sum() < a.kept.sum()) for a, b in zip(full, capped))} scenes "
-          f"lose {sum(int(a.kept.sum() - b.kept.sum()) for a, b in zip(full, capped))} bodies", flush=True)
+def compare_quality(targets, distractors, configs: dict, n_piles: int) -> None:
+    """The same ``n_piles`` fixed-seed 20 + 10 piles under each config (warm cache): seconds and
+    steps per pile, bodies kept, interpenetration of the kept bodies (per-pile maximum), and the
+    rest check: REST_CHECK_STEPS more steps from the final state, bodies moved > 1 mm or 1 deg."""
+    header = (f"{'20 + 10 piles':>24} | s/pile med   p90   max | steps med  p90  max | kept    | "
+              f"penetration max/med mm | rest check ({REST_CHECK_STEPS} steps): moved > 1 mm/1 deg, worst mm/deg")
+    rows = []
+    for name, cfg in configs.items():
+        cache = ShapeCache()
+        seconds, steps, kept, depth, moving, worst_mm, worst_deg = [], [], 0, [], 0, 0.0, 0.0
+        for pile in range(n_piles):
+            bodies = scene_bodies(targets, distractors, 20, 10, rng=derive_rng(0, "bench-physics-scene", 20, 10, pile))
+            for body in bodies:
+                cache.geometry(body, cfg)
+            rng = derive_rng(0, "bench-physics-drop", 20, 10, pile)
+            start = time.perf_counter()
+            with DropSimulation(bodies, cfg, rng=rng, cache=cache) as sim:
+                while sim.step():
+                    pass
+                result = sim.result()
+                seconds.append(time.perf_counter() - start)
+                moved, turned = sim.drift(REST_CHECK_STEPS)
+            steps.append(result.steps)
+            kept += int(result.kept.sum())
+            depth.append(result.max_penetration)
+            moved, turned = moved[result.kept], np.degrees(turned[result.kept])
+            moving += int(((moved > 1e-3) | (turned > 1.0)).sum())
+            worst_mm, worst_deg = max(worst_mm, 1000 * moved.max()), max(worst_deg, turned.max())
+        rows.append(f"{name:>24} | {np.median(seconds):10.2f} {np.percentile(seconds, 90):5.2f} {max(seconds):5.2f} | "
+                    f"{int(np.median(steps)):9d} {int(np.percentile(steps, 90)):4d} {max(steps):4d} | "
+                    f"{kept:3d}/{30 * n_piles:<3d} | {1000 * max(depth):14.1f} / {1000 * np.median(depth):.1f} | "
+                    f"{moving:3d} bodies, {worst_mm:.1f} mm / {worst_deg:.1f} deg")
+    print("\n".join([header, *rows]), flush=True)
 
 
 def _generator(state: dict) -> np.random.Generator:
@@ -99,9 +131,8 @@ def main() -> None:
     distractors = distractor_objects(n_random_urdfs=10)
     print(f"loaded {len(targets)} targets, {len(distractors)} distractors in {time.perf_counter() - start:.1f} s", flush=True)
     run_case(targets, distractors, 7, 6, PhysicsConfig(), 5)
-    full = run_case(targets, distractors, 20, 10, PhysicsConfig(), N_PILES)
-    compare_rest_states(full, run_case(targets, distractors, 20, 10, PhysicsConfig(max_steps=LOWER_CAP), N_PILES),
-                        LOWER_CAP)
+    compare_quality(targets, distractors, {"defaults (baseline)": PhysicsConfig(), "scene=bop_pbr": recipe_physics()},
+                    N_PILES)
     run_case(targets, distractors, 7, 6, PhysicsConfig(collision="vhacd"), 2)
 
 

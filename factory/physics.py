@@ -705,6 +705,27 @@ class DropSimulation:
             max_penetration=float(max(remaining, default=0.0)))
         return self._result
 
+    def drift(self, extra_steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """Rest check: simulate ``extra_steps`` more steps from the state now (ignoring the step
+        cap) and say how far each body went: (N,) float64 the largest displacement of any of its
+        collision-hull vertices, metres, and (N,) float64 its rotation angle, radians. Call after
+        ``result()`` if that is wanted for the state the drop ended in."""
+        if self._client is None:
+            raise RuntimeError("drop simulation already closed")
+        if extra_steps < 1:
+            raise ValueError(f"extra_steps must be >= 1, got {extra_steps}")
+        before = self._read_poses()
+        for _ in range(extra_steps):
+            self._client.stepSimulation()
+        after = self._read_poses()
+        moved, turned = np.empty(len(self._ids)), np.empty(len(self._ids))
+        for i, T_body_model in enumerate(self._T_body_model):
+            points = [self._hulls[i] @ T_wb[:3, :3].T + T_wb[:3, 3]
+                      for T_wb in (before[i] @ np.linalg.inv(T_body_model), after[i] @ np.linalg.inv(T_body_model))]
+            moved[i] = np.linalg.norm(points[1] - points[0], axis=1).max()
+            turned[i] = Rotation.from_matrix(before[i][:3, :3].T @ after[i][:3, :3]).magnitude()
+        return moved, turned
+
     def _victim(self, a: int, b: int) -> int:
         """Which of two interpenetrating bodies to drop: a distractor before a target, else the later."""
         ta, tb = self.bodies[a].is_target, self.bodies[b].is_target

@@ -2,11 +2,13 @@
 from __future__ import annotations
 
 import itertools
+from pathlib import Path
 
 import numpy as np
 import pybullet
 import pytest
 import trimesh
+from omegaconf import OmegaConf
 from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
@@ -138,15 +140,11 @@ def test_settled_household_scene(household):
         while sim.step():
             pass
         result = sim.result()
-        for _ in range(240):
-            sim.client.stepSimulation()
-        later = sim.current_poses()
+        moved, _ = sim.drift(240)
     assert result.settled and result.steps < cfg.max_steps, result.summary()
     assert result.kept.sum() >= 11, result.summary()
     check_settled_scene(bodies, cfg, result)
-    for i in np.flatnonzero(result.kept):
-        moved = np.abs(posed(bodies[i], later[i]) - posed(bodies[i], result.poses[i])).max()
-        assert moved < 0.005, f"body {i} still moving: {moved * 1000:.1f} mm in 1 s more"
+    assert moved[result.kept].max() < 0.005, f"kept bodies still moving in 1 s more: {moved * 1000} mm"
 
 
 def test_same_seed_same_poses_other_seed_other_poses():
@@ -160,6 +158,52 @@ def test_same_seed_same_poses_other_seed_other_poses():
     assert a.steps == b.steps
     assert not np.allclose(a.poses, c.poses)
     check_settled_scene(bodies, cfg, a)
+
+
+def test_drift_is_the_motion_of_the_next_steps():
+    """Rest check: a body released in the air falls 1/2 g t^2 (less its damping) without
+    turning; a box lying settled moves by well under a millimetre in 1 s more."""
+    body = box_body(("flat",), (0.12, 0.07, 0.03))
+    cfg = PhysicsConfig(linear_damping=0.0)
+    with DropSimulation([body], cfg, rng=np.random.default_rng(3)) as sim:
+        moved, turned = sim.drift(24)
+        assert moved[0] == pytest.approx(0.5 * physics.GRAVITY * (24 * cfg.time_step) ** 2, rel=0.05)
+        assert turned[0] < 1e-9
+        while sim.step():
+            pass
+        assert sim.result().settled
+        moved, turned = sim.drift(240)
+        assert moved[0] < 1e-4 and turned[0] < np.radians(0.1)
+    with DropSimulation([body], cfg, rng=np.random.default_rng(3)) as sim, pytest.raises(ValueError, match="extra_steps"):
+        sim.drift(0)
+
+
+def recipe_physics() -> PhysicsConfig:
+    """scene=bop_pbr's physics: the defaults with conf/scene/bop_pbr.yaml's ``physics`` keys."""
+    recipe = OmegaConf.load(Path(__file__).resolve().parents[2] / "conf" / "scene" / "bop_pbr.yaml")
+    return PhysicsConfig(**OmegaConf.to_container(recipe.physics))
+
+
+def test_recipe_physics_is_deterministic_and_rests(household):
+    """scene=bop_pbr's damped drop: same seed, byte-identical poses; kept bodies inside, apart,
+    and still resting after 1 s more simulated (< 5 mm, as the defaults' household test asks:
+    bench_physics shows a few bodies of a pile creeping by 1-10 mm under either config)."""
+    bodies = [mesh_body((m.obj_id,), m.trimesh) for m in household] + small_bodies()
+    cfg = recipe_physics()
+    assert cfg.linear_damping > PhysicsConfig().linear_damping
+    results = []
+    for _ in range(2):
+        with DropSimulation(bodies, cfg, rng=np.random.default_rng(11)) as sim:
+            while sim.step():
+                pass
+            results.append(sim.result())
+            moved, turned = sim.drift(240)
+    a, b = results
+    np.testing.assert_array_equal(a.poses, b.poses)
+    np.testing.assert_array_equal(a.kept, b.kept)
+    assert a.settled and a.kept.sum() >= len(bodies) - 1, a.summary()
+    check_settled_scene(bodies, cfg, a)
+    assert moved[a.kept].max() < 0.005, moved
 
 
 def test_two_interleaved_drops_do_not_interfere():
