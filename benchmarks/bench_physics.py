@@ -88,7 +88,7 @@ def compare_quality(targets, distractors, configs: dict, n_piles: int) -> None:
     """The same ``n_piles`` fixed-seed 20 + 10 piles under each config (warm cache): seconds and
     steps per pile, bodies kept, interpenetration of the kept bodies (per-pile maximum), and the
     rest check: REST_CHECK_STEPS more steps from the final state, bodies moved > 1 mm or 1 deg."""
-    header = (f"{'20 + 10 piles':>24} | s/pile med   p90   max | steps med  p90  max | kept    | "
+    header = (f"{'20 + 10 piles':>24} | s/pile mean  med   p90   max | steps mean  med  p90  max | kept    | "
               f"penetration max/med mm | rest check ({REST_CHECK_STEPS} steps): moved > 1 mm/1 deg, worst mm/deg")
     rows = []
     for name, cfg in configs.items():
@@ -112,8 +112,9 @@ def compare_quality(targets, distractors, configs: dict, n_piles: int) -> None:
             moved, turned = moved[result.kept], np.degrees(turned[result.kept])
             moving += int(((moved > 1e-3) | (turned > 1.0)).sum())
             worst_mm, worst_deg = max(worst_mm, 1000 * moved.max()), max(worst_deg, turned.max())
-        rows.append(f"{name:>24} | {np.median(seconds):10.2f} {np.percentile(seconds, 90):5.2f} {max(seconds):5.2f} | "
-                    f"{int(np.median(steps)):9d} {int(np.percentile(steps, 90)):4d} {max(steps):4d} | "
+        rows.append(f"{name:>24} | {np.mean(seconds):11.2f} {np.median(seconds):5.2f} {np.percentile(seconds, 90):5.2f} "
+                    f"{max(seconds):5.2f} | {int(np.mean(steps)):10d} {int(np.median(steps)):4d} "
+                    f"{int(np.percentile(steps, 90)):4d} {max(steps):4d} | "
                     f"{kept:3d}/{30 * n_piles:<3d} | {1000 * max(depth):14.1f} / {1000 * np.median(depth):.1f} | "
                     f"{moving:3d} bodies, {worst_mm:.1f} mm / {worst_deg:.1f} deg")
     print("\n".join([header, *rows]), flush=True)

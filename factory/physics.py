@@ -63,6 +63,10 @@ class PhysicsConfig:
     max_steps : step cap; a body still moving then is dropped as 'not settled'.
     rest_linear, rest_angular : a body is at rest when its speed now and its mean speed over
         the last ``rest_steps`` consecutive steps are below these (m/s, rad/s).
+    late_rest_after, late_rest_scale : from step ``late_rest_after`` on (0: never) the rest
+        thresholds are ``late_rest_scale`` times larger, so a pile whose last bodies only creep
+        or rock in place stops there instead of at the cap; drops that settle earlier are
+        unchanged, byte for byte.
     collision : 'hull' (convex hull of the mesh) or 'vhacd' (pybullet's convex decomposition,
         for concave shapes; slow once per mesh, then cached).
     hull_tolerance : the hull is simplified (quickhull stopped early) until every mesh vertex
@@ -97,6 +101,8 @@ class PhysicsConfig:
     rest_linear: float = 0.005
     rest_angular: float = 0.05
     rest_steps: int = 48
+    late_rest_after: int = 0
+    late_rest_scale: float = 2.0
     collision: str = "hull"
     hull_tolerance: float = 0.001
     collision_margin: float = 0.001
@@ -129,6 +135,8 @@ class PhysicsConfig:
         require(self.rest_angular > 0, "rest_angular", f"must be > 0, got {self.rest_angular}")
         require(1 <= self.rest_steps <= self.max_steps, "rest_steps",
                 f"must be in [1, max_steps={self.max_steps}], got {self.rest_steps}")
+        require(self.late_rest_after >= 0, "late_rest_after", f"must be >= 0, got {self.late_rest_after}")
+        require(self.late_rest_scale >= 1, "late_rest_scale", f"must be >= 1, got {self.late_rest_scale}")
         require_choice(self.collision, "collision", COLLISIONS)
         require(self.hull_tolerance >= 0, "hull_tolerance", f"must be >= 0, got {self.hull_tolerance}")
         require(self.collision_margin >= 0, "collision_margin", f"must be >= 0, got {self.collision_margin}")
@@ -640,7 +648,8 @@ class DropSimulation:
 
         At rest: the speeds now and the mean speeds over the last ``rest_steps`` steps (centre
         displacement and rotation angle over that window, divided by its duration) are below
-        ``rest_linear`` and ``rest_angular``. The mean makes the test immune to the solver's
+        ``rest_linear`` and ``rest_angular`` (``late_rest_scale`` times those from step
+        ``late_rest_after`` on). The mean makes the test immune to the solver's
         zero-mean contact jitter while still catching slow creeping.
         """
         cfg = self.cfg
@@ -652,15 +661,17 @@ class DropSimulation:
         window = cfg.rest_steps
         slot = self.steps % (window + 1)
         self._ring_position[slot], self._ring_quat[slot] = position, quat
-        instant = (np.einsum("ij,ij->i", linear, linear) < cfg.rest_linear ** 2) & \
-                  (np.einsum("ij,ij->i", angular, angular) < cfg.rest_angular ** 2)
+        late = 0 < cfg.late_rest_after <= self.steps
+        rest_linear, rest_angular = np.array([cfg.rest_linear, cfg.rest_angular]) * (cfg.late_rest_scale if late else 1.0)
+        instant = (np.einsum("ij,ij->i", linear, linear) < rest_linear ** 2) & \
+                  (np.einsum("ij,ij->i", angular, angular) < rest_angular ** 2)
         if self.steps >= window:
             then = (slot + 1) % (window + 1)
             span = window * cfg.time_step
             moved = np.linalg.norm(position - self._ring_position[then], axis=1) / span
             cos_half = np.clip(np.abs(np.einsum("ij,ij->i", quat, self._ring_quat[then])), 0.0, 1.0)
             turned = 2.0 * np.arccos(cos_half) / span
-            self._at_rest = instant & (moved < cfg.rest_linear) & (turned < cfg.rest_angular)
+            self._at_rest = instant & (moved < rest_linear) & (turned < rest_angular)
         half_box = 0.5 * np.asarray(cfg.box_size)
         self._out = (position[:, 2] < 0.0) | np.any(np.abs(position[:, :2]) > half_box, axis=1)
         self.settled = bool(np.all(self._at_rest | self._out))

@@ -1,12 +1,10 @@
 # The BOP'20 PBR scale: 20 targets and 10 distractors per scene.
 n_targets: 20
 n_distractors: 10
-# Piles of 30 settle sooner with more damping and rolling/spinning friction (bench_physics, 10
-# fixed-seed piles against the defaults): steps median 452 -> ~290, max 1672 -> ~680; the cap
-# (5 s simulated) bounds the worst case.
+# Piles of 30 that have not settled after 2.5 s simulated stop as soon as their last bodies
+# creep or rock under twice the rest thresholds (bench_physics, 20 fixed-seed piles against
+# the defaults: steps mean 609 -> 464, p90 1643 -> 619, max 2400 -> 1619; bodies kept and
+# penetration unchanged; the rest check as the defaults'). Piles settled by then are unchanged.
 physics:
-  linear_damping: 0.3
-  angular_damping: 0.6
-  rolling_friction: 0.01
-  spinning_friction: 0.01
-  max_steps: 1200
+  late_rest_after: 600
+  late_rest_scale: 2.0

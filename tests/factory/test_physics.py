@@ -78,6 +78,8 @@ def test_config_errors_name_the_key():
         PhysicsConfig(box_size=[0.4, 0.4], drop_area=[0.5, 0.3])
     with pytest.raises(ConfigError, match="rest_steps"):
         PhysicsConfig(max_steps=10, rest_steps=20)
+    with pytest.raises(ConfigError, match="late_rest_scale"):
+        PhysicsConfig(late_rest_scale=0.5)
 
 
 def test_config_is_a_hydra_schema():
@@ -185,12 +187,12 @@ def recipe_physics() -> PhysicsConfig:
 
 
 def test_recipe_physics_is_deterministic_and_rests(household):
-    """scene=bop_pbr's damped drop: same seed, byte-identical poses; kept bodies inside, apart,
+    """scene=bop_pbr's drop: same seed, byte-identical poses; kept bodies inside, apart,
     and still resting after 1 s more simulated (< 5 mm, as the defaults' household test asks:
     bench_physics shows a few bodies of a pile creeping by 1-10 mm under either config)."""
     bodies = [mesh_body((m.obj_id,), m.trimesh) for m in household] + small_bodies()
     cfg = recipe_physics()
-    assert cfg.linear_damping > PhysicsConfig().linear_damping
+    assert cfg.late_rest_after > 0
     results = []
     for _ in range(2):
         with DropSimulation(bodies, cfg, rng=np.random.default_rng(11)) as sim:
@@ -274,6 +276,18 @@ def test_a_step_cap_above_the_settling_step_changes_nothing():
     assert (capped.steps, capped.settled) == (full.steps, True)
     short = drop(bodies, PhysicsConfig(max_steps=full.steps // 2), rng=np.random.default_rng(5))
     assert not short.settled and (short.reasons == physics.REASON_UNSETTLED).any()
+
+
+def test_late_rest_changes_nothing_before_it_and_stops_a_creeping_pile_there():
+    bodies = small_bodies()
+    full = drop(bodies, PhysicsConfig(), rng=np.random.default_rng(5))
+    after = drop(bodies, PhysicsConfig(late_rest_after=full.steps + 1), rng=np.random.default_rng(5))
+    np.testing.assert_array_equal(full.poses, after.poses)
+    assert after.steps == full.steps
+    early = PhysicsConfig(late_rest_after=full.steps // 2, late_rest_scale=1e6)
+    a, b = (drop(bodies, early, rng=np.random.default_rng(5)) for _ in range(2))
+    np.testing.assert_array_equal(a.poses, b.poses)
+    assert (a.steps, a.settled) == (full.steps // 2, True) and a.kept.all(), a.summary()
 
 
 def test_step_cap_marks_bodies_not_settled():
