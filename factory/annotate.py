@@ -24,7 +24,7 @@ from factory.config import ConfigError, require
 from factory.fixtures.parts import object_keys
 from factory.frame import InstanceGT
 from factory.gt import bbox_from_corners, visib_fraction
-from factory.tags import PoseCandidate, TagObservation, joint_pose, resolve_ambiguity
+from factory.tags import PoseCandidate, TagObservation, joint_pose, resolve_ambiguity, rotation_angle_deg
 
 PHASES = ("fixture_on", "fixture_off", "reattached")
 ON_PHASES = ("fixture_on", "reattached")
@@ -159,8 +159,7 @@ def rotation_deg(Ra: np.ndarray, Rb: np.ndarray, spin_axis: Optional[np.ndarray]
     if spin_axis is not None:
         a, b = Ra @ spin_axis, Rb @ spin_axis
         return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b)), float(a @ b))))
-    R = Ra.T @ Rb
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+    return rotation_angle_deg(Ra, Rb)
 
 
 def pose_error(T_a: np.ndarray, T_b: np.ndarray, spin_axis: Optional[np.ndarray] = None) -> tuple:

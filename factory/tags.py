@@ -397,9 +397,14 @@ def joint_pose(observations, K: np.ndarray, dist: np.ndarray | None = None, *, i
                      tuple(o.tag_id for o, keep in zip(observations, inl) if not keep), tuple(alternatives))
 
 
-def _rotation_deg(Ta: np.ndarray, Tb: np.ndarray) -> float:
-    R = Ta[:3, :3].T @ Tb[:3, :3]
+def rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    """Angle (degrees) of the rotation between two (3, 3) rotations."""
+    R = Ra.T @ Rb
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def _rotation_deg(Ta: np.ndarray, Tb: np.ndarray) -> float:
+    return rotation_angle_deg(Ta[:3, :3], Tb[:3, :3])
 
 
 def resolve_ambiguity(candidates, *, agree_deg: float = 15.0, miss_px: float = 2.0) -> list:
