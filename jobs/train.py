@@ -264,7 +264,8 @@ def run_training(data: str, source: FrameSource, config: TrainConfig, out_dir: s
              len(splits["test"]), *(len({r.scene for r in splits[k]}) for k in ("train", "val", "test")))
     symmetries = "shape" if config.model.flip_head else "declared"
     datasets = {name: CropDataset(source, refs_, config.crop, config.augment if name == "train" else None,
-                                  seed=config.seed, cache=config.cache, symmetries=symmetries)
+                                  seed=config.seed, cache=config.cache, symmetries=symmetries,
+                                  half_turn_tolerance=config.model.flip_tolerance)
                 for name, refs_ in splits.items()}
     if config.cache:
         start = time.perf_counter()

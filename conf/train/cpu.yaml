@@ -37,6 +37,7 @@ optim:
   max_train_crops: 0
   num_workers: 0
 split:
+  assign: hash   # a scene keeps its split when shards are added (count: the former permutation)
   val_fraction: 0.1
   test_fraction: 0.1
   by_variant: false

@@ -42,7 +42,7 @@ from scipy.spatial.transform import Rotation
 
 from factory.config import require
 from factory.frame import Frame, InstanceGT
-from factory.rng import derive_rng
+from factory.rng import derive_rng, stage_key
 from factory.train.augment import AugmentConfig, augment_crop
 from factory.train.crops import Crop, CropConfig, extract_crop, qualifies
 from factory.train.pose import site_target
@@ -157,14 +157,16 @@ def _about(R: np.ndarray, centre: np.ndarray) -> np.ndarray:
     return T
 
 
-def shape_symmetries(entry: ObjectEntry, tolerance: float = 0.03,
-                     n_continuous: int = 12) -> tuple[np.ndarray, tuple]:
+def shape_symmetries(entry: ObjectEntry, tolerance: float = 0.03, n_continuous: int = 12, *,
+                     half_turn_tolerance: Optional[float] = None) -> tuple[np.ndarray, tuple]:
     """The symmetries of the object's shape alone, as an untextured copy of it would have them.
 
     Rotations about the model's bbox axes through the bbox centre that map ``entry.points``
     onto themselves: the 95th percentile of the distances to the nearest model point is below
     ``tolerance`` x diameter. An axis is continuous when every ``n_continuous``-th of a turn
-    maps, else of order 4 or 2 when a quarter or a half turn does. Returns (discrete (K, 4, 4)
+    maps, else of order 4 or 2 when a quarter or a half turn does; a half turn is held to
+    ``half_turn_tolerance`` (default ``tolerance``), so that a looser one admits the nearly
+    symmetric ends of a carton or a tube without making it a cylinder. Returns (discrete (K, 4, 4)
     float64 metres, the group the discrete ones generate, identity excluded; continuous: BOP
     dicts {"axis", "offset"}). Textured objects declare no symmetry, yet a network that does not
     read the texture can only recover their pose up to these: the rotation error measured under
@@ -174,9 +176,9 @@ def shape_symmetries(entry: ObjectEntry, tolerance: float = 0.03,
     centre = entry.bbox_min + entry.bbox_size / 2
     tree = cKDTree(points)
 
-    def maps(R: np.ndarray) -> bool:
+    def maps(R: np.ndarray, within: float = tolerance) -> bool:
         distance = tree.query((points - centre) @ R.T + centre)[0]
-        return float(np.percentile(distance, 95)) <= tolerance * entry.diameter
+        return float(np.percentile(distance, 95)) <= within * entry.diameter
 
     def turn(axis: np.ndarray, fraction: float) -> np.ndarray:
         return Rotation.from_rotvec(axis * 2 * np.pi * fraction).as_matrix()
@@ -187,7 +189,7 @@ def shape_symmetries(entry: ObjectEntry, tolerance: float = 0.03,
             continuous.append({"axis": axis.tolist(), "offset": centre.tolist()})
         elif maps(turn(axis, 0.25)):
             generators.append(turn(axis, 0.25))
-        elif maps(turn(axis, 0.5)):
+        elif maps(turn(axis, 0.5), tolerance if half_turn_tolerance is None else half_turn_tolerance):
             generators.append(turn(axis, 0.5))
     if len(continuous) >= 2:
         return np.zeros((0, 4, 4)), tuple(continuous)
@@ -203,10 +205,11 @@ def shape_symmetries(entry: ObjectEntry, tolerance: float = 0.03,
     return (np.stack(discrete) if discrete else np.zeros((0, 4, 4))), tuple(continuous)
 
 
-def with_shape_symmetries(entry: ObjectEntry) -> ObjectEntry:
-    """``entry`` whose symmetries are its declared ones plus its shape's (``shape_symmetries``):
-    the alternatives a network that learns the shape's coordinates may choose between."""
-    discrete, continuous = shape_symmetries(entry)
+def with_shape_symmetries(entry: ObjectEntry, half_turn_tolerance: float = 0.03) -> ObjectEntry:
+    """``entry`` whose symmetries are its declared ones plus its shape's (``shape_symmetries``,
+    half turns within ``half_turn_tolerance``): the alternatives a network that learns the
+    shape's coordinates may choose between."""
+    discrete, continuous = shape_symmetries(entry, half_turn_tolerance=half_turn_tolerance)
     declared = np.asarray(entry.symmetries_discrete, np.float64).reshape(-1, 4, 4)
     return replace(entry, symmetries_discrete=np.concatenate([declared, discrete]),
                                symmetries_continuous=entry.symmetries_continuous or continuous)
@@ -260,6 +263,11 @@ def index_crops(source: FrameSource, config: CropConfig,
 class SplitConfig:
     """Train/val/test by scene; optionally hold out deformation variants for test.
 
+    assign : ``hash``: a scene's split is drawn from (seed, its key) alone, so it keeps its
+        split when shards are added to the run (a grown run tests on a superset of the scenes it
+        tested on, and trains on none of them); the fractions hold on average. ``count``: the
+        exact fractions of a seeded permutation of all scenes (the assignment before 2026-12-20;
+        adding shards moves scenes between splits).
     by_variant : test only on (obj_id, variant_id) pairs never seen in train or val;
         ``heldout_variants`` of each object's deformed variants (id >= 0) are held out.
     max_train_scenes : train on at most this many of the training scenes (0: all). The
@@ -267,6 +275,7 @@ class SplitConfig:
         val and test scenes do not change, so runs at several sizes form a learning curve.
     """
 
+    assign: str = "hash"
     val_fraction: float = 0.1
     test_fraction: float = 0.1
     by_variant: bool = False
@@ -274,6 +283,7 @@ class SplitConfig:
     max_train_scenes: int = 0
 
     def __post_init__(self):
+        require(self.assign in ("hash", "count"), "assign", f"{self.assign!r} is not 'hash' or 'count'")
         require(0.0 <= self.val_fraction < 1.0, "val_fraction", f"{self.val_fraction} is outside [0, 1)")
         require(0.0 < self.test_fraction < 1.0, "test_fraction", f"{self.test_fraction} is outside (0, 1)")
         require(self.val_fraction + self.test_fraction < 1.0, "test_fraction",
@@ -286,21 +296,40 @@ def _stable_order(keys) -> list:
     return sorted(keys, key=lambda k: (zlib.crc32(str(k).encode()), str(k)))
 
 
+def _scene_draw(seed: int, stage: str, scene) -> float:
+    """A uniform [0, 1) number of one scene key, the same in every process and run."""
+    return float(derive_rng(seed, stage, stage_key(str(scene))).random())
+
+
 def split_scenes(scenes: Sequence[str], config: SplitConfig, *, seed: int) -> dict[str, set]:
-    """Scene keys -> {"train", "val", "test"} sets; at least one test scene, and one val scene
-    when ``val_fraction`` > 0 and there are 3 or more scenes."""
+    """Scene keys -> {"train", "val", "test"} sets (``config.assign``); at least one test scene,
+    and one val scene when ``val_fraction`` > 0 and there are 3 or more scenes (under ``hash``,
+    the scenes of lowest draw make up for an empty test or val split and the highest for an
+    empty training one: only runs of a few scenes need that)."""
     unique = _stable_order(set(scenes))
-    if len(unique) < 2:
-        raise ValueError(f"a split by scene needs at least 2 scenes, the source has {len(unique)}")
-    order = [unique[i] for i in derive_rng(seed, "split-scenes").permutation(len(unique))]
-    n = len(order)
-    n_test = max(1, int(round(config.test_fraction * n)))
-    n_val = max(1 if n >= 3 else 0, int(round(config.val_fraction * n))) if config.val_fraction > 0 else 0
-    n_val = min(n_val, n - n_test - 1)
-    train = order[n_test + n_val:]
+    n = len(unique)
+    if n < 2:
+        raise ValueError(f"a split by scene needs at least 2 scenes, the source has {n}")
+    want_val = config.val_fraction > 0 and n >= 3
+    if config.assign == "hash":
+        draw = {k: _scene_draw(seed, "split-scene", k) for k in unique}
+        by_draw = sorted(unique, key=lambda k: (draw[k], str(k)))
+        test = {k for k in unique if draw[k] < config.test_fraction} or {by_draw[0]}
+        val = {k for k in unique if k not in test and draw[k] < config.test_fraction + config.val_fraction}
+        if want_val and not val:
+            val = {next(k for k in by_draw if k not in test)}
+        rest = [k for k in unique if k not in test and k not in val] or [by_draw[-1]]
+        test, val = test - set(rest), val - set(rest)
+        train = sorted(rest, key=lambda k: (_scene_draw(seed, "train-order", k), str(k)))
+    else:
+        order = [unique[i] for i in derive_rng(seed, "split-scenes").permutation(n)]
+        n_test = max(1, int(round(config.test_fraction * n)))
+        n_val = max(1 if want_val else 0, int(round(config.val_fraction * n))) if config.val_fraction > 0 else 0
+        n_val = min(n_val, n - n_test - 1)
+        test, val, train = set(order[:n_test]), set(order[n_test:n_test + n_val]), order[n_test + n_val:]
     if config.max_train_scenes:
         train = train[:config.max_train_scenes]
-    return {"test": set(order[:n_test]), "val": set(order[n_test:n_test + n_val]), "train": set(train)}
+    return {"test": set(test), "val": set(val), "train": set(train)}
 
 
 def heldout_variants(refs: Sequence[CropRef], fraction: float, *, seed: int) -> set[tuple[int, int]]:
@@ -382,9 +411,9 @@ class CropDataset(torch.utils.data.Dataset):
     crop's scale-invariant translation, ``pose.site_target``), obj_index (int64: the object's
     rank among the sorted obj_ids of ``source.objects``, for per-object heads), sym_count (int64:
     how many of the S rows are the object's own, the rest is padding), item (int).
-    ``symmetries="shape"`` adds each object's shape symmetries (``with_shape_symmetries``) to
-    the alternatives: the targets of a network that learns coordinates up to them and
-    classifies which one the crop shows (``model.flip_head``).
+    ``symmetries="shape"`` adds each object's shape symmetries (``with_shape_symmetries``, half
+    turns within ``half_turn_tolerance``) to the alternatives: the targets of a network that learns coordinates
+    up to them and classifies which one the crop shows (``model.flip_head``).
 
     ``dataset[i]`` is the plain crop; ``dataset[(epoch, i)]`` (from ``EpochSampler``) is crop i
     augmented with a generator derived from (seed, epoch, i). ``cache=True`` keeps the plain
@@ -395,14 +424,16 @@ class CropDataset(torch.utils.data.Dataset):
 
     def __init__(self, source: FrameSource, refs: Sequence[CropRef], crop: CropConfig,
                  augment: Optional[AugmentConfig] = None, *, seed: int, n_continuous: int = 8,
-                 max_symmetries: int = 64, cache: bool = False, symmetries: str = "declared"):
+                 max_symmetries: int = 64, cache: bool = False, symmetries: str = "declared",
+                 half_turn_tolerance: float = 0.03):
         if symmetries not in ("declared", "shape"):
             raise ValueError(f"symmetries must be 'declared' or 'shape', got {symmetries!r}")
         self.source, self.refs, self.crop_config, self.augment = source, list(refs), crop, augment
         self.seed, self.cache = seed, cache
         syms = {}
         for obj_id, entry in source.objects.items():
-            A, b = normalised_symmetries(with_shape_symmetries(entry) if symmetries == "shape" else entry, n_continuous)
+            alternatives = with_shape_symmetries(entry, half_turn_tolerance) if symmetries == "shape" else entry
+            A, b = normalised_symmetries(alternatives, n_continuous)
             if len(A) > max_symmetries:
                 raise ValueError(f"object {obj_id}: {len(A)} symmetry samples exceed max_symmetries={max_symmetries}")
             syms[obj_id] = (A, b)

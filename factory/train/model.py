@@ -37,7 +37,13 @@ class ModelConfig:
         of a box, a spin of a can: what the shape alone cannot tell) and classify, per object,
         which of those alternatives the crop shows (what the texture tells). A regression that
         must guess between alternatives it cannot tell apart averages them into shrunk,
-        useless coordinates; a classifier that guesses picks one."""
+        useless coordinates; a classifier that guesses picks one.
+    flip_tolerance : which half turns count as the shape's symmetries for the flip head: those
+        that map the model's points onto themselves within this fraction of its diameter (95th
+        percentile; quarter turns and spins stay at 0.03, ``dataset.shape_symmetries``). 0.03
+        takes exact ones only; 0.1 also takes a carton's or a tube's end-over-end half turn (its
+        gable or cap 7-9 % of the diameter off), which the coordinates learn slowly and the
+        classifier quickly (README: shape symmetries)."""
 
     base_channels: int = 16
     depth: int = 3
@@ -46,11 +52,13 @@ class ModelConfig:
     translation_head: bool = False
     per_object_heads: bool = False
     flip_head: bool = False
+    flip_tolerance: float = 0.03
 
     def __post_init__(self):
         require(4 <= self.base_channels <= 256, "base_channels", f"{self.base_channels} is outside 4..256")
         require(1 <= self.depth <= 6, "depth", f"{self.depth} is outside 1..6")
         require(0 <= self.global_latent <= 4096, "global_latent", f"{self.global_latent} is outside 0..4096")
+        require(0 < self.flip_tolerance <= 0.5, "flip_tolerance", f"{self.flip_tolerance} is outside (0, 0.5]")
 
 
 def _block(c_in: int, c_out: int, stride: int = 1) -> nn.Sequential:

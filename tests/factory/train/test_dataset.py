@@ -9,6 +9,7 @@ from factory.config import ConfigError
 from factory.train.crops import CropConfig
 from factory.train.dataset import (CropDataset, CropRef, EpochSampler, FrameSource, PerProcess, SplitConfig,
                                    index_crops, shape_symmetries, split_crops)
+from factory.train.synthetic import SyntheticSource
 from tests.factory.train.helpers import entry_of, surface_of_box
 
 
@@ -23,16 +24,42 @@ def refs_of(n_scenes: int, views: int, per_view: int = 2, variants: int = 0) -> 
     return refs
 
 
-def test_split_puts_no_scene_in_two_splits():
+@pytest.mark.parametrize("assign", ["hash", "count"])
+def test_split_puts_no_scene_in_two_splits(assign):
     refs = refs_of(40, 5)
-    splits = split_crops(refs, SplitConfig(), seed=3)
+    splits = split_crops(refs, SplitConfig(assign=assign), seed=3)
     scenes = {name: {r.scene for r in rs} for name, rs in splits.items()}
     assert not scenes["train"] & scenes["val"] and not scenes["train"] & scenes["test"]
     assert not scenes["val"] & scenes["test"]
     assert sum(len(rs) for rs in splits.values()) == len(refs)
-    assert len(scenes["test"]) == 4 and len(scenes["val"]) == 4
-    assert splits == split_crops(refs, SplitConfig(), seed=3)
-    assert splits["test"] != split_crops(refs, SplitConfig(), seed=4)["test"]
+    if assign == "count":
+        assert len(scenes["test"]) == 4 and len(scenes["val"]) == 4
+    else:  # 10 % of 40 on average: binomial, sd 1.9
+        assert 1 <= len(scenes["test"]) <= 9 and 1 <= len(scenes["val"]) <= 9
+    assert splits == split_crops(refs, SplitConfig(assign=assign), seed=3)
+    assert splits["test"] != split_crops(refs, SplitConfig(assign=assign), seed=4)["test"]
+
+
+def test_hash_split_keeps_every_scenes_split_when_the_run_grows():
+    def scenes_of(n):
+        return {name: {r.scene for r in rs} for name, rs in split_crops(refs_of(n, 2), SplitConfig(), seed=1).items()}
+
+    small, grown = scenes_of(200), scenes_of(1000)
+    for name in ("train", "val", "test"):
+        assert small[name] <= grown[name]
+    assert 60 <= len(grown["test"]) <= 140  # 10 % of 1000, sd 9.5
+    counted = [{r.scene for r in split_crops(refs_of(n, 2), SplitConfig(assign="count"), seed=1)["test"]}
+               for n in (200, 1000)]
+    assert not counted[0] <= counted[1]  # the permutation moves test scenes into training
+
+
+def test_hash_split_of_a_few_scenes_still_tests_and_validates():
+    for n, seed, config in ((2, 0, SplitConfig()), (3, 0, SplitConfig()), (5, 1, SplitConfig()),
+                            (2, 0, SplitConfig(test_fraction=0.9, val_fraction=0.0))):  # all would test
+        splits = split_crops(refs_of(n, 1), config, seed=seed)
+        scenes = {name: {r.scene for r in rs} for name, rs in splits.items()}
+        assert len(scenes["test"]) >= 1 and scenes["train"]
+        assert (len(scenes["val"]) >= 1) == (n >= 3 and config.val_fraction > 0)
 
 
 def test_max_train_scenes_nests_training_subsets_and_keeps_val_and_test():
@@ -136,3 +163,22 @@ def test_shape_symmetries_of_a_box_a_square_prism_a_cylinder_and_an_asymmetric_s
     wedge = entry_of(np.concatenate([surface_of_box((0.1, 0.06, 0.2)), [[0.05, 0.03, 0.16], [0.04, 0.03, 0.14]],
                                      surface_of_box((0.03, 0.03, 0.05), offset=(0.035, 0.015, 0.1))]))
     assert len(shape_symmetries(wedge)[0]) == 0 and shape_symmetries(wedge)[1] == ()
+
+
+def test_a_looser_half_turn_tolerance_admits_a_tubes_capped_end_only():
+    cap = surface_of_box((0.02, 0.02, 0.02), offset=(0.0, 0.0, 0.1))  # at one end only: 8 % of the diameter
+    tube = entry_of(np.concatenate([surface_of_box((0.05, 0.03, 0.18)), cap]))
+    exact, _ = shape_symmetries(tube)
+    assert len(exact) == 1  # the half turn about the long axis keeps the cap where it is
+    loose, continuous = shape_symmetries(tube, half_turn_tolerance=0.1)
+    assert len(loose) == 3 and continuous == ()  # end over end too: the group of a box, no quarter turn or spin
+
+
+def test_crop_dataset_takes_the_flip_heads_half_turn_tolerance():
+    juice = SyntheticSource(n_scenes=1, views=1, per_scene=1, obj_ids=(2,), width=160, height=120, focal=170.0,
+                            seed=0)  # a carton whose gable top is 7 % of its diameter off its end-over-end turn
+    config = CropConfig(size=16)
+    refs = index_crops(juice, config)
+    counts = [int(CropDataset(juice, refs, config, seed=0, symmetries="shape", half_turn_tolerance=tolerance)[0]
+                  ["sym_count"]) for tolerance in (0.03, 0.1)]
+    assert counts == [2, 4]
