@@ -23,6 +23,7 @@ from typing import Any, Optional
 from tqdm import tqdm
 
 from factory.config import require, require_choice
+from jobs.common import interrupt_on_sigterm
 
 
 @dataclass
@@ -78,6 +79,7 @@ class Cluster:
         else:
             ray.init(num_cpus=self.config.num_cpus, ignore_reinit_error=True, include_dashboard=False,
                      log_to_driver=False, configure_logging=False)
+        interrupt_on_sigterm()
         self.ray = ray
         return self
 

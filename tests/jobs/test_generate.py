@@ -86,6 +86,51 @@ def test_interrupted_run_resumes_to_the_same_bytes(reference, tmp_path):
     assert checksums(run_dir) == checksums(ref_dir)
 
 
+def _descendants(pid: int) -> set[int]:
+    parents = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        parents[int(stat.parent.name)] = int(fields[1])
+    found, frontier = set(), {pid}
+    while frontier:
+        frontier = {child for child, parent in parents.items() if parent in frontier} - found
+        found |= frontier
+    return found
+
+
+def _running(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def test_sigterm_stops_the_driver_cleanly_and_releases_the_run(reference, tmp_path):
+    ref_dir, _ = reference
+    run_dir = tmp_path / "run"
+    driver = forge(run_dir, "cluster.num_cpus=1", wait=False)
+    deadline = time.time() + 300
+    while time.time() < deadline and not list((run_dir / "shards").glob("*.commit.json")):
+        time.sleep(0.05)
+    ray_processes = _descendants(driver.pid)
+    assert ray_processes, "the driver started no Ray process"
+    driver.send_signal(signal.SIGTERM)
+    _, stderr = driver.communicate(timeout=120)
+    assert driver.returncode == 130, stderr
+    assert "interrupted: what was committed is kept" in stderr
+    locks = sorted((run_dir / "driver").glob("*.json"))
+    assert locks and json.loads(locks[-1].read_text())["released"] is True
+    deadline = time.time() + 30
+    while time.time() < deadline and any(_running(p) for p in ray_processes):
+        time.sleep(0.5)
+    assert not [p for p in ray_processes if _running(p)], "Ray processes outlived the driver"
+    forge(run_dir, check=0)
+    assert checksums(run_dir) == checksums(ref_dir)
+
+
 def test_failed_shard_is_recorded_and_only_it_is_retried(reference, tmp_path):
     ref_dir, _ = reference
     run_dir = tmp_path / "run"
