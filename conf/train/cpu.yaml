@@ -21,6 +21,7 @@ model:
   global_latent: 256
   translation_head: true   # translation from the crop (CDPN SITE), rotation from PnP
   flip_head: true   # coordinates up to the shape's symmetries + a classifier of the side (README: shape symmetries)
+  flip_tolerance: 0.1   # also a carton's or tube's end-over-end half turn (median re 76 -> 47 deg at 3038 steps)
 loss:
   fg_weight: 3.0
   bg_weight: 1.0

@@ -18,12 +18,16 @@ model:
   coord_channels: true
   global_latent: 512
   translation_head: true
+  flip_head: true   # as the CPU default (measured there, README: shape symmetries)
+  flip_tolerance: 0.1
 loss:
   spread_weight: 0.5
 optim:
   epochs: 60
   batch_size: 64
   lr: 0.001
+  schedule: cosine
+  warmup_steps: 500
   lr_gamma: 0.96
   max_train_crops: 0
   num_workers: 4

@@ -42,8 +42,9 @@ class ModelConfig:
         that map the model's points onto themselves within this fraction of its diameter (95th
         percentile; quarter turns and spins stay at 0.03, ``dataset.shape_symmetries``). 0.03
         takes exact ones only; 0.1 also takes a carton's or a tube's end-over-end half turn (its
-        gable or cap 7-9 % of the diameter off), which the coordinates learn slowly and the
-        classifier quickly (README: shape symmetries)."""
+        gable or cap 7-9 % of the diameter off): left to the coordinates, which end is which
+        was still a coin toss after 3000 CPU steps; left to the classifier, the median rotation
+        error of those objects fell from 125-139 to 41-61 deg (README: shape symmetries)."""
 
     base_channels: int = 16
     depth: int = 3
