@@ -30,6 +30,16 @@ def forge(run_dir, *extra, check=None, wait=True):
     return result
 
 
+def driver_after_first_commit(run_dir: Path) -> subprocess.Popen:
+    """A one-CPU driver of ``run_dir``, still running, once it has committed its first shard."""
+    driver = forge(run_dir, "cluster.num_cpus=1", wait=False)
+    deadline = time.time() + 300
+    while time.time() < deadline and not list((run_dir / "shards").glob("*.commit.json")):
+        time.sleep(0.05)
+    assert list((run_dir / "shards").glob("*.commit.json")), "no shard committed in time"
+    return driver
+
+
 def shard_group(run_dir: Path, shard_id: int) -> zarr.Group:
     """The committed attempt of a shard, found through its commit record."""
     attempt = json.loads((run_dir / schema.shard_commit(shard_id)).read_text())["attempt"]
@@ -71,11 +81,7 @@ def test_end_to_end_reads_back_with_plain_zarr(reference):
 def test_interrupted_run_resumes_to_the_same_bytes(reference, tmp_path):
     ref_dir, _ = reference
     run_dir = tmp_path / "run"
-    driver = forge(run_dir, "cluster.num_cpus=1", wait=False)
-    deadline = time.time() + 300
-    while time.time() < deadline and not list((run_dir / "shards").glob("*.commit.json")):
-        time.sleep(0.05)
-    assert list((run_dir / "shards").glob("*.commit.json")), "no shard committed in time"
+    driver = driver_after_first_commit(run_dir)
     driver.send_signal(signal.SIGKILL)  # its Ray worker lives on: it must not commit for a dead driver
     driver.wait()
     time.sleep(3.0)
@@ -111,10 +117,7 @@ def _running(pid: int) -> bool:
 def test_sigterm_stops_the_driver_cleanly_and_releases_the_run(reference, tmp_path):
     ref_dir, _ = reference
     run_dir = tmp_path / "run"
-    driver = forge(run_dir, "cluster.num_cpus=1", wait=False)
-    deadline = time.time() + 300
-    while time.time() < deadline and not list((run_dir / "shards").glob("*.commit.json")):
-        time.sleep(0.05)
+    driver = driver_after_first_commit(run_dir)
     ray_processes = _descendants(driver.pid)
     assert ray_processes, "the driver started no Ray process"
     driver.send_signal(signal.SIGTERM)
