@@ -28,6 +28,7 @@ must be picklable and must not carry open handles (zarr groups, files) across pr
 open them lazily on first use per process, e.g. with ``PerProcess`` below. Frames must be
 deterministic: ``frame(i)`` returns the same arrays in every process and every call.
 """
+import ast
 import zlib
 from collections import OrderedDict
 from collections.abc import Callable, Hashable, Mapping, Sequence
@@ -265,7 +266,8 @@ class SplitConfig:
 
     assign : ``hash``: a scene's split is drawn from (seed, its key) alone, so it keeps its
         split when shards are added to the run (a grown run tests on a superset of the scenes it
-        tested on, and trains on none of them); the fractions hold on average. ``count``: the
+        tested on, and trains on none of them); the fractions hold closely for integer scene
+        keys (low-discrepancy draws), on average for others. ``count``: the
         exact fractions of a seeded permutation of all scenes (the assignment before 2026-12-20;
         adding shards moves scenes between splits).
     by_variant : test only on (obj_id, variant_id) pairs never seen in train or val;
@@ -296,8 +298,34 @@ def _stable_order(keys) -> list:
     return sorted(keys, key=lambda k: (zlib.crc32(str(k).encode()), str(k)))
 
 
+def _kronecker_steps(d: int) -> np.ndarray:
+    """The steps of the R_d low-discrepancy sequence: 1 / g**i, g the positive root of x**(d+1) = x + 1."""
+    g = 2.0
+    for _ in range(64):
+        g = (1.0 + g) ** (1.0 / (d + 1))
+    return (1.0 / g) ** np.arange(1, d + 1)
+
+
+def _integer_key(scene):
+    """A scene key (or the ``repr`` of one, as ``CropRef.scene`` holds it) as a tuple of ints, else as is."""
+    if isinstance(scene, str):
+        try:
+            scene = ast.literal_eval(scene)
+        except (ValueError, SyntaxError):
+            return scene
+    return (scene,) if isinstance(scene, (int, np.integer)) else scene
+
+
 def _scene_draw(seed: int, stage: str, scene) -> float:
-    """A uniform [0, 1) number of one scene key, the same in every process and run."""
+    """A [0, 1) number of one scene key, the same in every process and run. Integer keys (a BOP
+    scene id, a run's (shard, scene)) take a seeded offset plus a low-discrepancy step per index
+    (the R_d sequence), so a run's scenes fall below a threshold close to its fraction (the
+    demo's 16 x 8 scenes: 11 to 14 below 0.1 for seeds 0-2, where independent draws give 12.8 +-
+    3.4); other keys a hash of the key."""
+    ints = _integer_key(scene)
+    if isinstance(ints, tuple) and ints and all(isinstance(k, (int, np.integer)) for k in ints):
+        offset = derive_rng(seed, stage).random()
+        return float((offset + np.dot(np.asarray(ints, np.float64), _kronecker_steps(len(ints)))) % 1.0)
     return float(derive_rng(seed, stage, stage_key(str(scene))).random())
 
 

@@ -53,6 +53,17 @@ def test_hash_split_keeps_every_scenes_split_when_the_run_grows():
     assert not counted[0] <= counted[1]  # the permutation moves test scenes into training
 
 
+def test_hash_split_of_a_runs_shard_scene_keys_is_close_to_its_fractions():
+    refs = [CropRef(i, 1, 1, -1, repr((shard, scene))) for i, (shard, scene) in
+            enumerate((a, b) for a in range(16) for b in range(8))]  # CropRef.scene: the repr of a run's key
+    for seed in range(5):
+        scenes = {name: {r.scene for r in rs} for name, rs in split_crops(refs, SplitConfig(), seed=seed).items()}
+        assert 10 <= len(scenes["test"]) <= 16 and 10 <= len(scenes["val"]) <= 16  # 12.8 expected
+    grown = [CropRef(i, 1, 1, -1, repr((a, b))) for i, (a, b) in enumerate((a, b) for a in range(40) for b in range(8))]
+    small, big = (split_crops(r, SplitConfig(), seed=2) for r in (refs, grown))
+    assert {r.scene for r in small["test"]} <= {r.scene for r in big["test"]}
+
+
 def test_hash_split_of_a_few_scenes_still_tests_and_validates():
     for n, seed, config in ((2, 0, SplitConfig()), (3, 0, SplitConfig()), (5, 1, SplitConfig()),
                             (2, 0, SplitConfig(test_fraction=0.9, val_fraction=0.0))):  # all would test
