@@ -316,6 +316,10 @@ def _integer_key(scene):
     return (scene,) if isinstance(scene, (int, np.integer)) else scene
 
 
+def _hash_draw(seed: int, stage: str, scene) -> float:
+    return float(derive_rng(seed, stage, stage_key(str(scene))).random())
+
+
 def _scene_draw(seed: int, stage: str, scene) -> float:
     """A [0, 1) number of one scene key, the same in every process and run. Integer keys (a BOP
     scene id, a run's (shard, scene)) take a seeded offset plus a low-discrepancy step per index
@@ -326,7 +330,7 @@ def _scene_draw(seed: int, stage: str, scene) -> float:
     if isinstance(ints, tuple) and ints and all(isinstance(k, (int, np.integer)) for k in ints):
         offset = derive_rng(seed, stage).random()
         return float((offset + np.dot(np.asarray(ints, np.float64), _kronecker_steps(len(ints)))) % 1.0)
-    return float(derive_rng(seed, stage, stage_key(str(scene))).random())
+    return _hash_draw(seed, stage, scene)
 
 
 def split_scenes(scenes: Sequence[str], config: SplitConfig, *, seed: int) -> dict[str, set]:
@@ -348,7 +352,7 @@ def split_scenes(scenes: Sequence[str], config: SplitConfig, *, seed: int) -> di
             val = {next(k for k in by_draw if k not in test)}
         rest = [k for k in unique if k not in test and k not in val] or [by_draw[-1]]
         test, val = test - set(rest), val - set(rest)
-        train = sorted(rest, key=lambda k: (_scene_draw(seed, "train-order", k), str(k)))
+        train = sorted(rest, key=lambda k: (_hash_draw(seed, "train-order", k), str(k)))  # a random order
     else:
         order = [unique[i] for i in derive_rng(seed, "split-scenes").permutation(n)]
         n_test = max(1, int(round(config.test_fraction * n)))
@@ -440,8 +444,8 @@ class CropDataset(torch.utils.data.Dataset):
     rank among the sorted obj_ids of ``source.objects``, for per-object heads), sym_count (int64:
     how many of the S rows are the object's own, the rest is padding), item (int).
     ``symmetries="shape"`` adds each object's shape symmetries (``with_shape_symmetries``, half
-    turns within ``half_turn_tolerance``) to the alternatives: the targets of a network that learns coordinates
-    up to them and classifies which one the crop shows (``model.flip_head``).
+    turns within ``half_turn_tolerance``) to the alternatives: the targets of a network that
+    learns coordinates up to them and classifies which one the crop shows (``model.flip_head``).
 
     ``dataset[i]`` is the plain crop; ``dataset[(epoch, i)]`` (from ``EpochSampler``) is crop i
     augmented with a generator derived from (seed, epoch, i). ``cache=True`` keeps the plain
