@@ -51,6 +51,8 @@ THESIS_REFERENCE = {"median_te_mm": 100.0, "median_re_deg": 125.0, "coord_err_25
 # Keys that may change between a run and its resumption without changing the training curve
 # (optim.epochs only under the exponential schedule: the cosine one spans all epochs).
 RESUMABLE_KEYS = ("optim.epochs", "optim.num_workers", "eval", "pnp", "bend")
+# Keys added to the fingerprint after checkpoints were written, with the value those had.
+ADDED_KEYS = {"split.assign": "count", "model.flip_tolerance": 0.03}
 
 
 @dataclass
@@ -225,7 +227,7 @@ def load_init(init: str, model: torch.nn.Module, fingerprint: dict, device: torc
     if not path.is_file():
         raise ConfigError("init", f"{init}: no checkpoint there (a .pt file or a forge-train out_dir)")
     state = torch.load(path, map_location=device, weights_only=False)
-    theirs = state.get("fingerprint", {})
+    theirs = {**ADDED_KEYS, **state.get("fingerprint", {})}
     diff = sorted(k for k in fingerprint if (k.startswith("model.") or k == "crop.size") and theirs.get(k) != fingerprint[k])
     if diff:
         raise ConfigError("init", f"{path} holds another network: " + ", ".join(
@@ -288,7 +290,8 @@ def run_training(data: str, source: FrameSource, config: TrainConfig, out_dir: s
         log.info("initialised from %s", init)
     if last.is_file():
         state = torch.load(last, map_location=device, weights_only=False)
-        diff = {k: (state["fingerprint"].get(k), v) for k, v in fingerprint.items() if state["fingerprint"].get(k) != v}
+        stored = {**ADDED_KEYS, **state["fingerprint"]}
+        diff = {k: (stored.get(k), v) for k, v in fingerprint.items() if stored.get(k) != v}
         if diff:
             lines = ", ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in sorted(diff.items()))
             raise JobFailed(f"{out_dir} holds a run with another config; not resuming ({lines}); use a new out_dir")

@@ -63,6 +63,16 @@ def test_resume_continues_the_same_curve(source, tmp_path):
     with pytest.raises(JobFailed, match="optim.lr"):
         run_training(SPEC, source, TrainConfig(**{**tiny_config(4).__dict__, "optim": OptimConfig(
             epochs=4, batch_size=6, lr=1e-3)}), str(tmp_path / "b"), cpu)
+    # a checkpoint written before split.assign and model.flip_tolerance existed had count / 0.03
+    last = tmp_path / "b" / "checkpoints" / "last.pt"
+    state = torch.load(last, weights_only=False)
+    state["fingerprint"] = {k: v for k, v in state["fingerprint"].items()
+                            if k not in ("split.assign", "model.flip_tolerance")}
+    torch.save(state, last)
+    with pytest.raises(JobFailed, match="split.assign: 'count' -> 'hash'"):
+        run_training(SPEC, source, tiny_config(3), str(tmp_path / "b"), cpu)
+    counted = TrainConfig(**{**tiny_config(3).__dict__, "split": SplitConfig(assign="count")})
+    assert run_training(SPEC, source, counted, str(tmp_path / "b"), cpu)["epochs"] == 3
 
 
 def test_split_keeps_scenes_apart_in_the_job(source, tmp_path):
