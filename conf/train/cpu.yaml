@@ -1,7 +1,7 @@
 # The CPU default: 64 px crops, a U-Net with a Pix2Pose-style fully connected bottleneck, a SITE
 # translation head and a flip head (2.1 M parameters), every training crop x 36 epochs, cosine lr.
-# On the demo run (128 scenes x 4 views: 2682 training crops, about 3000 steps of 32) it takes
-# 16-19 min on 2 cores. Figures and the learning curve: README, Training.
+# On the demo run (128 scenes x 4 views: 2650 training crops, 2952 steps of 32) it takes 28 min
+# of training, 31 min in all, on 2 cores. Figures and the learning curve: README, Training.
 seed: 0
 cache: true
 crop:
