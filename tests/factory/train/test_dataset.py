@@ -76,7 +76,7 @@ def test_hash_split_of_a_few_scenes_still_tests_and_validates():
 def test_max_train_scenes_nests_training_subsets_and_keeps_val_and_test():
     refs = refs_of(100, 3)
     full = split_crops(refs, SplitConfig(), seed=5)
-    sizes = (5, 20, 80)
+    sizes = (5, 20, 60)  # of the about 80 training scenes
     subsets = [split_crops(refs, SplitConfig(max_train_scenes=n), seed=5) for n in sizes]
     scenes = [{r.scene for r in s["train"]} for s in subsets]
     assert [len(s) for s in scenes] == list(sizes)
