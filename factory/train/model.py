@@ -157,7 +157,8 @@ class Pix2PoseNet(nn.Module):
         if flip is not None:
             if obj_index is None:
                 raise ValueError("a net with a flip head needs each crop's obj_index")
-            result["flip_logits"] = flip.view(-1, self.n_objects, self.n_alternatives)[torch.arange(len(flip)), obj_index]
+            per_object = flip.view(-1, self.n_objects, self.n_alternatives)
+            result["flip_logits"] = per_object[torch.arange(len(flip)), obj_index]
         return result
 
 
