@@ -30,7 +30,8 @@ from omegaconf import MISSING, DictConfig
 
 from factory.config import ConfigError, require_choice
 from factory.rng import derive_rng
-from factory.train.dataset import CropDataset, EpochSampler, FrameSource, image_id, index_crops, split_crops
+from factory.train.dataset import (SHAPE_TOLERANCE, CropDataset, EpochSampler, FrameSource, image_id, index_crops,
+                                   split_crops)
 from factory.train.loop import TrainConfig, evaluate_losses, evaluate_poses, lr_scheduler, train_epoch
 from factory.train.metrics import Estimate, bop_scores, summarize
 from factory.train.model import Pix2PoseNet, count_parameters
@@ -52,7 +53,7 @@ THESIS_REFERENCE = {"median_te_mm": 100.0, "median_re_deg": 125.0, "coord_err_25
 # (optim.epochs only under the exponential schedule: the cosine one spans all epochs).
 RESUMABLE_KEYS = ("optim.epochs", "optim.num_workers", "eval", "pnp", "bend")
 # Keys added to the fingerprint after checkpoints were written, with the value those had.
-ADDED_KEYS = {"split.assign": "count", "model.flip_tolerance": 0.03}
+ADDED_KEYS = {"split.assign": "count", "model.flip_tolerance": SHAPE_TOLERANCE}
 
 
 @dataclass

@@ -158,7 +158,11 @@ def _about(R: np.ndarray, centre: np.ndarray) -> np.ndarray:
     return T
 
 
-def shape_symmetries(entry: ObjectEntry, tolerance: float = 0.03, n_continuous: int = 12, *,
+# The tolerance of a shape's exact symmetries (fraction of the diameter, 95th percentile).
+SHAPE_TOLERANCE = 0.03
+
+
+def shape_symmetries(entry: ObjectEntry, tolerance: float = SHAPE_TOLERANCE, n_continuous: int = 12, *,
                      half_turn_tolerance: Optional[float] = None) -> tuple[np.ndarray, tuple]:
     """The symmetries of the object's shape alone, as an untextured copy of it would have them.
 
@@ -206,14 +210,14 @@ def shape_symmetries(entry: ObjectEntry, tolerance: float = 0.03, n_continuous: 
     return (np.stack(discrete) if discrete else np.zeros((0, 4, 4))), tuple(continuous)
 
 
-def with_shape_symmetries(entry: ObjectEntry, half_turn_tolerance: float = 0.03) -> ObjectEntry:
+def with_shape_symmetries(entry: ObjectEntry, half_turn_tolerance: float = SHAPE_TOLERANCE) -> ObjectEntry:
     """``entry`` whose symmetries are its declared ones plus its shape's (``shape_symmetries``,
     half turns within ``half_turn_tolerance``): the alternatives a network that learns the
     shape's coordinates may choose between."""
     discrete, continuous = shape_symmetries(entry, half_turn_tolerance=half_turn_tolerance)
     declared = np.asarray(entry.symmetries_discrete, np.float64).reshape(-1, 4, 4)
     return replace(entry, symmetries_discrete=np.concatenate([declared, discrete]),
-                               symmetries_continuous=entry.symmetries_continuous or continuous)
+                   symmetries_continuous=entry.symmetries_continuous or continuous)
 
 
 def normalised_symmetries(entry: ObjectEntry, n_continuous: int = 8) -> tuple[np.ndarray, np.ndarray]:
@@ -306,31 +310,41 @@ def _kronecker_steps(d: int) -> np.ndarray:
     return (1.0 / g) ** np.arange(1, d + 1)
 
 
-def _integer_key(scene):
-    """A scene key (or the ``repr`` of one, as ``CropRef.scene`` holds it) as a tuple of ints, else as is."""
+def _integer_key(scene) -> Optional[tuple[int, ...]]:
+    """A scene key (or the ``repr`` of one, as ``CropRef.scene`` holds it) as a tuple of ints;
+    None for any other key."""
     if isinstance(scene, str):
         try:
             scene = ast.literal_eval(scene)
         except (ValueError, SyntaxError):
-            return scene
-    return (scene,) if isinstance(scene, (int, np.integer)) else scene
+            return None
+    ints = (scene,) if isinstance(scene, (int, np.integer)) else scene
+    if isinstance(ints, tuple) and ints and all(isinstance(k, (int, np.integer)) for k in ints):
+        return tuple(int(k) for k in ints)
+    return None
 
 
 def _hash_draw(seed: int, stage: str, scene) -> float:
     return float(derive_rng(seed, stage, stage_key(str(scene))).random())
 
 
-def _scene_draw(seed: int, stage: str, scene) -> float:
-    """A [0, 1) number of one scene key, the same in every process and run. Integer keys (a BOP
+def _scene_draws(seed: int, stage: str, scenes: Sequence) -> dict:
+    """A [0, 1) number per scene key, a function of (seed, stage, key) alone. Integer keys (a BOP
     scene id, a run's (shard, scene)) take a seeded offset plus a low-discrepancy step per index
     (the R_d sequence), so a run's scenes fall below a threshold close to its fraction (the
     demo's 16 x 8 scenes: 11 to 14 below 0.1 for seeds 0-2, where independent draws give 12.8 +-
     3.4); other keys a hash of the key."""
-    ints = _integer_key(scene)
-    if isinstance(ints, tuple) and ints and all(isinstance(k, (int, np.integer)) for k in ints):
-        offset = derive_rng(seed, stage).random()
-        return float((offset + np.dot(np.asarray(ints, np.float64), _kronecker_steps(len(ints)))) % 1.0)
-    return _hash_draw(seed, stage, scene)
+    offset = derive_rng(seed, stage).random()
+    steps: dict[int, np.ndarray] = {}
+    draws = {}
+    for scene in scenes:
+        ints = _integer_key(scene)
+        if ints is None:
+            draws[scene] = _hash_draw(seed, stage, scene)
+        else:
+            step = steps.setdefault(len(ints), _kronecker_steps(len(ints)))
+            draws[scene] = float((offset + np.dot(np.asarray(ints, np.float64), step)) % 1.0)
+    return draws
 
 
 def split_scenes(scenes: Sequence[str], config: SplitConfig, *, seed: int) -> dict[str, set]:
@@ -344,7 +358,7 @@ def split_scenes(scenes: Sequence[str], config: SplitConfig, *, seed: int) -> di
         raise ValueError(f"a split by scene needs at least 2 scenes, the source has {n}")
     want_val = config.val_fraction > 0 and n >= 3
     if config.assign == "hash":
-        draw = {k: _scene_draw(seed, "split-scene", k) for k in unique}
+        draw = _scene_draws(seed, "split-scene", unique)
         by_draw = sorted(unique, key=lambda k: (draw[k], str(k)))
         test = {k for k in unique if draw[k] < config.test_fraction} or {by_draw[0]}
         val = {k for k in unique if k not in test and draw[k] < config.test_fraction + config.val_fraction}
@@ -457,7 +471,7 @@ class CropDataset(torch.utils.data.Dataset):
     def __init__(self, source: FrameSource, refs: Sequence[CropRef], crop: CropConfig,
                  augment: Optional[AugmentConfig] = None, *, seed: int, n_continuous: int = 8,
                  max_symmetries: int = 64, cache: bool = False, symmetries: str = "declared",
-                 half_turn_tolerance: float = 0.03):
+                 half_turn_tolerance: float = SHAPE_TOLERANCE):
         if symmetries not in ("declared", "shape"):
             raise ValueError(f"symmetries must be 'declared' or 'shape', got {symmetries!r}")
         self.source, self.refs, self.crop_config, self.augment = source, list(refs), crop, augment

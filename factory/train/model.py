@@ -21,6 +21,7 @@ from torch import nn
 import torch.nn.functional as F
 
 from factory.config import require
+from factory.train.dataset import SHAPE_TOLERANCE
 
 
 @dataclass
@@ -53,7 +54,7 @@ class ModelConfig:
     translation_head: bool = False
     per_object_heads: bool = False
     flip_head: bool = False
-    flip_tolerance: float = 0.03
+    flip_tolerance: float = SHAPE_TOLERANCE
 
     def __post_init__(self):
         require(4 <= self.base_channels <= 256, "base_channels", f"{self.base_channels} is outside 4..256")
