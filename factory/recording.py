@@ -25,6 +25,7 @@ from factory.cameras import look_at
 from factory.config import require, require_choice
 from factory.objects.model import ObjectModel
 from factory.render import Light, RenderConfig, SceneRenderer, Surface
+from factory.sensor import sensor_depth
 from factory.tags import sticker_size, tag_image
 
 CAMERAS = {"ximea": (2464, 2056, 2320.0), "manta": (2056, 1504, 2250.0)}  # width, height, focal length px
@@ -173,12 +174,10 @@ def _removed(T_world_frame: np.ndarray, cfg: RecordSimConfig, *, rng: np.random.
 
 
 def depth_noise(depth: np.ndarray, cfg: RecordSimConfig, *, rng: np.random.Generator) -> np.ndarray:
-    """Captured depth from rendered z-depth (metres): std ``depth_noise_mm`` x z^2 (z in m), bias,
-    dropout; 0 stays 0."""
-    z = np.asarray(depth, np.float64)
-    noisy = z + (cfg.depth_bias_mm + rng.standard_normal(z.shape) * cfg.depth_noise_mm * z ** 2) * 1e-3
-    noisy[(z <= 0) | (rng.random(z.shape) < cfg.depth_dropout)] = 0.0
-    return noisy.astype(np.float32)
+    """Captured depth from rendered z-depth (metres): ``sensor.sensor_depth`` with the config's
+    noise (std ``depth_noise_mm`` x z^2), bias and dropout."""
+    return sensor_depth(depth, noise_mm=cfg.depth_noise_mm, bias_mm=cfg.depth_bias_mm, dropout=cfg.depth_dropout,
+                        rng=rng)
 
 
 def distort(image: np.ndarray, K: np.ndarray, dist, *, nearest: bool = False) -> np.ndarray:
