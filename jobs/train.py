@@ -12,7 +12,9 @@ held-out test split is evaluated: ``metrics.json`` (top-level ``median_te_mm``,
 ``median_re_deg``, ``ar_mssd``, ``ar_mspd``, per-object figures, ``bop``: BOP's scores),
 ``records.json`` (per crop), ``results.csv`` and ``targets.json`` (the predictions as a BOP
 results file and the crops as BOP targets: ``forge-eval`` scores them alike), box plots
-``te_box.png``, ``re_box.png``, ``coord_err_box.png`` and ``panels.png``.
+``te_box.png``, ``re_box.png``, ``coord_err_box.png`` and ``panels.png``. Where the source has
+depth, the same predicted coordinates also give a pose from RGB-D (``factory.train.rgbd``):
+``metrics.json``'s ``rgbd`` and ``results_rgbd.csv``.
 """
 import dataclasses
 import io
@@ -33,7 +35,7 @@ from factory.rng import derive_rng
 from factory.train.dataset import (SHAPE_TOLERANCE, CropDataset, EpochSampler, FrameSource, image_id, index_crops,
                                    split_crops)
 from factory.train.loop import TrainConfig, evaluate_losses, evaluate_poses, lr_scheduler, train_epoch
-from factory.train.metrics import Estimate, bop_scores, summarize
+from factory.train.metrics import Estimate, bop_scores, pose_record, summarize
 from factory.train.model import Pix2PoseNet, count_parameters
 from factory.train.plots import box_plot, qualitative_panel, stack_rows
 from jobs.common import CONF_DIR, JobFailed, entry_point, stage_config
@@ -51,7 +53,7 @@ THESIS_REFERENCE = {"median_te_mm": 100.0, "median_re_deg": 125.0, "coord_err_25
 
 # Keys that may change between a run and its resumption without changing the training curve
 # (optim.epochs only under the exponential schedule: the cosine one spans all epochs).
-RESUMABLE_KEYS = ("optim.epochs", "optim.num_workers", "eval", "pnp", "bend")
+RESUMABLE_KEYS = ("optim.epochs", "optim.num_workers", "eval", "pnp", "bend", "rgbd")
 # Keys added to the fingerprint after checkpoints were written, with the value those had.
 ADDED_KEYS = {"split.assign": "count", "model.flip_tolerance": SHAPE_TOLERANCE}
 
@@ -208,14 +210,43 @@ HEADLINE = ("median_te_mm", "median_re_deg", "add_recall", "ar_mssd", "ar_mspd",
 def evaluate_model(model, source: FrameSource, dataset: CropDataset, loader, config: TrainConfig,
                    device: torch.device, names: dict):
     """(metrics, records, samples, estimates, targets) of ``model`` on ``dataset``'s crops:
-    ``summarize``'s per-crop figures plus ``bop`` (``bop_scores``) and top-level ar_mssd, ar_mspd."""
+    ``summarize``'s per-crop figures plus ``bop`` (``bop_scores``) and top-level ar_mssd, ar_mspd;
+    where the crops carry depth, ``metrics["rgbd"]`` holds the same of the RGB-D estimates.
+    ``estimates``: BOP estimates under "rgb" and, with depth, "rgbd"."""
     records, samples = evaluate_poses(model, loader, source.objects, config.pnp, device, seed=config.seed,
-                                      n_samples=config.eval.n_panels, shapes=variant_shapes(source), bend=config.bend)
+                                      n_samples=config.eval.n_panels, shapes=variant_shapes(source), bend=config.bend,
+                                      rgbd=config.rgbd)
+    metrics, rgb_estimates, targets = scored(source, dataset, records, names)
+    estimates = {"rgb": rgb_estimates}
+    rgbd = rgbd_records(records, source.objects)
+    if rgbd:
+        metrics["rgbd"], estimates["rgbd"], _ = scored(source, dataset, rgbd, names)
+    return metrics, records, samples, estimates, targets
+
+
+def scored(source: FrameSource, dataset: CropDataset, records: list[dict], names: dict):
+    """(metrics, BOP estimates, BOP targets): ``summarize`` of the records plus ``bop``
+    (``bop_scores``) and top-level ar_mssd, ar_mspd."""
     metrics = summarize(records, names)
     estimates, gts, targets, bop_objects = bop_evaluation(source, dataset, records)
     metrics["bop"] = bop_scores(estimates, gts, targets, bop_objects, {i: e.name for i, e in bop_objects.items()})
     metrics.update(ar_mssd=metrics["bop"]["ar_mssd"], ar_mspd=metrics["bop"]["ar_mspd"])
-    return metrics, records, samples, estimates, targets
+    return metrics, estimates, targets
+
+
+RGB_ONLY = ("rgbd", "bend", "bend_oracle", "pnp_te_mm", "pnp_add_mm")
+
+
+def rgbd_records(records: list[dict], objects) -> list[dict]:
+    """The records with their RGB-D estimate in place of the RGB one (the crop's other fields
+    kept; a crop without depth counts as no pose found), or [] when no crop had depth (a
+    source without it)."""
+    if not any("rgbd" in r for r in records):
+        return []
+    missing = {"T_est": None, "n_points": 0, "n_inliers": 0, "reason": "no depth in the crop"}
+    return [{k: v for k, v in r.items() if k not in RGB_ONLY}
+            | (r.get("rgbd") or pose_record(None, np.eye(4), objects[r["obj_id"]], shape=()) | missing)
+            for r in records]
 
 
 def load_init(init: str, model: torch.nn.Module, fingerprint: dict, device: torch.device) -> torch.nn.Module:
@@ -268,7 +299,8 @@ def run_training(data: str, source: FrameSource, config: TrainConfig, out_dir: s
     symmetries = "shape" if config.model.flip_head else "declared"
     datasets = {name: CropDataset(source, refs_, config.crop, config.augment if name == "train" else None,
                                   seed=config.seed, cache=config.cache, symmetries=symmetries,
-                                  half_turn_tolerance=config.model.flip_tolerance)
+                                  half_turn_tolerance=config.model.flip_tolerance,
+                                  depth=name == "test" and config.rgbd.enabled)
                 for name, refs_ in splits.items()}
     if config.cache:
         start = time.perf_counter()
@@ -337,7 +369,9 @@ def run_training(data: str, source: FrameSource, config: TrainConfig, out_dir: s
     names = _object_names(source)
     metrics, records, samples, estimates, targets = evaluate_model(model, source, datasets["test"], test_loader,
                                                                    config, device, names)
-    write_results(out / "results.csv", estimates)
+    for kind, file in (("rgb", "results.csv"), ("rgbd", "results_rgbd.csv")):
+        if kind in estimates:
+            write_results(out / file, estimates[kind])
     write_targets(out / "targets.json", targets)
     if init:
         initial = load_init(init, Pix2PoseNet(config.model, **network).to(device), fingerprint,
@@ -361,6 +395,12 @@ def run_training(data: str, source: FrameSource, config: TrainConfig, out_dir: s
              "AR_MSSD %.3f, AR_MSPD %.3f, pose found %.3f; wrote metrics.json, results.csv, targets.json, %s",
              len(records), time.perf_counter() - start, _fmt(metrics["median_te_mm"]), _fmt(metrics["median_re_deg"]),
              metrics["add_recall"], metrics["ar_mssd"], metrics["ar_mspd"], metrics["pose_found"], ", ".join(figures))
+    if "rgbd" in metrics:
+        d = metrics["rgbd"]
+        log.info("from RGB-D (depth noise %.1f mm at 1 m): median te %s mm, median re %s deg, ADD(-S) recall %.3f, "
+                 "AR_MSSD %.3f, AR_MSPD %.3f, pose found %.3f; wrote results_rgbd.csv", config.rgbd.depth_noise_mm,
+                 _fmt(d["median_te_mm"]), _fmt(d["median_re_deg"]), d["add_recall"], d["ar_mssd"], d["ar_mspd"],
+                 d["pose_found"])
     for fit in ("bend", "bend_oracle"):
         if fit in metrics["overall"]:
             b = metrics["overall"][fit]

@@ -13,7 +13,8 @@ import cv2
 import numpy as np
 
 from factory.config import require
-from factory.train.crops import Crop, apply_affine, compose_affine, crop_pixel_grid, invert_affine, sample_surface
+from factory.train.crops import (Crop, apply_affine, compose_affine, crop_pixel_grid, invert_affine, sample_nearest,
+                                 sample_surface)
 
 
 @dataclass
@@ -60,7 +61,8 @@ def rotate_crop(crop: Crop, angle_deg: float) -> Crop:
     """The crop rotated about its centre by ``angle_deg`` (cv2.getRotationMatrix2D's sign).
 
     rgb is resampled bilinearly (reflected border), xyz and mask point-sampled with
-    ``crops.sample_surface``; ``crop_to_image`` becomes ``A o R^-1``.
+    ``crops.sample_surface``, depth (if any) at the nearest crop pixel; ``crop_to_image``
+    becomes ``A o R^-1``.
     """
     n = crop.size
     centre = ((n - 1) / 2.0, (n - 1) / 2.0)
@@ -69,7 +71,9 @@ def rotate_crop(crop: Crop, angle_deg: float) -> Crop:
     rgb = cv2.warpAffine(crop.rgb, R, (n, n), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
     source = apply_affine(R_inv, crop_pixel_grid(n).reshape(-1, 2)).reshape(n, n, 2)
     xyz, mask = sample_surface(crop.xyz, crop.mask, source)
-    return crop.with_arrays(rgb=rgb, xyz=xyz, mask=mask, crop_to_image=compose_affine(crop.crop_to_image, R_inv))
+    depth = None if crop.depth is None else sample_nearest(crop.depth, source)
+    return crop.with_arrays(rgb=rgb, xyz=xyz, mask=mask, depth=depth,
+                            crop_to_image=compose_affine(crop.crop_to_image, R_inv))
 
 
 def _photometric(rgb: np.ndarray, config: AugmentConfig, record: AugmentRecord, rng: np.random.Generator) -> np.ndarray:

@@ -7,8 +7,9 @@ the object's longest axis (``factory.deform.bend_vertices``, noise and dents ign
 canonical point p is seen at ``project(K, T_m2c bend(p))``. Robust non-linear least squares
 (``scipy.optimize.least_squares``, soft-L1 or Huber on the pixel residuals) from the rigid
 PnP pose and a straight chain, with a weak Gaussian prior on each deflection (``prior_deg``)
-that keeps unobserved bones straight. Metres and radians inside; T_m2c maps the variant's
-model frame (the canonical frame, bent) into the camera.
+that keeps unobserved bones straight. With a depth image the observed 3D points join the
+residuals (``camera_pts``): pixels alone leave the distance to the camera loose. Metres and
+radians inside; T_m2c maps the variant's model frame (the canonical frame, bent) into the camera.
 """
 from dataclasses import dataclass
 from types import SimpleNamespace
@@ -99,23 +100,37 @@ def _pose(x: np.ndarray) -> np.ndarray:
 
 
 def fit_bend(model_pts: np.ndarray, image_pts: np.ndarray, K: np.ndarray, frame: ChainFrame, T_init: np.ndarray,
-             config: BendFitConfig = BendFitConfig(), *, rng: np.random.Generator) -> BendFit:
+             config: BendFitConfig = BendFitConfig(), *, rng: np.random.Generator,
+             camera_pts: Optional[np.ndarray] = None) -> BendFit:
     """Pose and bend from correspondences: canonical ``model_pts`` (N, 3) metres seen at
     ``image_pts`` (N, 2) pixels of a camera ``K`` (3, 3); ``T_init`` (4, 4) the start pose
-    (e.g. the rigid PnP pose); the chain starts straight. ``rng`` picks the subsample."""
+    (e.g. the rigid PnP pose); the chain starts straight. ``rng`` picks the subsample.
+    ``camera_pts`` (N, 3) metres, the points a depth image puts at those pixels (z <= 0: none),
+    add 3D residuals (the bent, posed point against the observed one, in pixels at its depth: as
+    a reprojection error, so one robust scale serves both), which fix the distance that pixels
+    alone leave loose."""
     P = np.asarray(model_pts, np.float64).reshape(-1, 3)
     x_img = np.asarray(image_pts, np.float64).reshape(-1, 2)
+    seen = None if camera_pts is None else np.asarray(camera_pts, np.float64).reshape(-1, 3)
     if len(P) > config.max_points:
         keep = np.sort(rng.choice(len(P), config.max_points, replace=False))
         P, x_img = P[keep], x_img[keep]
+        seen = None if seen is None else seen[keep]
     K = np.asarray(K, np.float64)
     n = config.n_bones
     prior = np.radians(config.prior_deg)
+    if seen is not None:
+        has_depth = seen[:, 2] > 0
+        seen, px_per_m = seen[has_depth], np.sqrt(K[0, 0] * K[1, 1]) / seen[has_depth, 2:3]
 
     def residuals(x: np.ndarray) -> np.ndarray:
         bent = bent_points(P, x[6:].reshape(n, 2), frame, config.smoothing)
         proj, _ = cv2.projectPoints(bent, x[:3], x[3:6], K, None)
-        return np.concatenate([(proj[:, 0] - x_img).ravel(), x[6:] / prior])
+        parts = [(proj[:, 0] - x_img).ravel()]
+        if seen is not None:
+            posed = bent[has_depth] @ cv2.Rodrigues(x[:3])[0].T + x[3:6]
+            parts.append(((posed - seen) * px_per_m).ravel())
+        return np.concatenate(parts + [x[6:] / prior])
 
     T0 = np.asarray(T_init, np.float64)
     x0 = np.concatenate([cv2.Rodrigues(T0[:3, :3])[0].ravel(), T0[:3, 3], np.zeros(2 * n)])
@@ -149,12 +164,14 @@ class VariantShape:
 
 
 def bend_record(model_pts: np.ndarray, image_pts: np.ndarray, K: np.ndarray, frame: ChainFrame, T_init: np.ndarray,
-                T_gt: np.ndarray, shape: VariantShape, config: BendFitConfig, *, rng: np.random.Generator) -> dict:
+                T_gt: np.ndarray, shape: VariantShape, config: BendFitConfig, *, rng: np.random.Generator,
+                camera_pts: Optional[np.ndarray] = None) -> dict:
     """Fit one deformed instance and score it: te_mm, re_deg of the fitted pose; vertex_mm, the
     median per-vertex error (camera frame) of the fitted bent model against the true variant,
     and rigid_vertex_mm, the same for the canonical model at ``T_init``; total_err_deg, the
-    largest per-axis error of the fitted chain's summed bend (None without ``total_deg``)."""
-    fit = fit_bend(model_pts, image_pts, K, frame, T_init, config, rng=rng)
+    largest per-axis error of the fitted chain's summed bend (None without ``total_deg``).
+    ``camera_pts``: depth for the fit (``fit_bend``)."""
+    fit = fit_bend(model_pts, image_pts, K, frame, T_init, config, rng=rng, camera_pts=camera_pts)
     fitted = bent_points(shape.canonical, fit.deflections, frame, config.smoothing)
     total = np.degrees(fit.deflections.sum(axis=0))
     return {"te_mm": translation_error_mm(fit.T_m2c, T_gt), "re_deg": rotation_error_deg(fit.T_m2c, T_gt),

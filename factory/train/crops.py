@@ -15,6 +15,7 @@ small fraction of a pixel (for rigid instances: the xyz of a deformed variant is
 its pose is the variant's).
 """
 from dataclasses import dataclass, replace
+from typing import Optional
 
 import cv2
 import numpy as np
@@ -59,6 +60,8 @@ class Crop:
     crop_to_image : (2, 3) float64, crop pixel (u, v, 1) -> full-image pixel (x, y).
     K : (3, 3) float64.  T_m2c : (4, 4) float64, metres, model (the variant's frame) -> camera.
     image_width : pixels, the full image's (BOP's MSPD thresholds scale with it).
+    depth : (N, N) float32 metres, the frame's depth at each crop pixel's nearest image pixel
+        (0: none), or None (crops cut without depth).
     """
 
     rgb: np.ndarray
@@ -71,6 +74,7 @@ class Crop:
     variant_id: int
     instance_id: int
     image_width: int
+    depth: Optional[np.ndarray] = None
 
     @property
     def size(self) -> int:
@@ -171,6 +175,17 @@ def sample_surface(values: np.ndarray, valid: np.ndarray, points: np.ndarray) ->
     return out, ok
 
 
+def sample_nearest(image: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(...,) values of the (H, W) ``image`` at the pixels nearest to ``points`` (..., 2) (x, y),
+    0 outside the image."""
+    h, w = image.shape[:2]
+    x, y = np.round(points[..., 0]).astype(np.int64), np.round(points[..., 1]).astype(np.int64)
+    inside = (x >= 0) & (x < w) & (y >= 0) & (y < h)
+    out = np.zeros(points.shape[:-1], image.dtype)
+    out[inside] = image[y[inside], x[inside]]
+    return out
+
+
 def normalise_xyz(xyz: np.ndarray, bbox_min: np.ndarray, bbox_size: np.ndarray) -> np.ndarray:
     """Model metres -> [0, 1] per axis (Eq. 4.2); (..., 3)."""
     return (xyz - bbox_min) / np.maximum(bbox_size, 1e-9)
@@ -186,8 +201,8 @@ def instance_box(instance: InstanceGT, which: str) -> tuple[int, int, int, int]:
 
 
 def extract_crop(frame: Frame, instance: InstanceGT, bbox_min: np.ndarray, bbox_size: np.ndarray,
-                 config: CropConfig) -> Crop:
-    """The crop of one instance of ``frame``.
+                 config: CropConfig, *, depth: bool = False) -> Crop:
+    """The crop of one instance of ``frame``, with its ``depth`` when asked.
 
     bbox_min, bbox_size : (3,) metres, the object's canonical bbox (normalises ``xyz``).
     Raises ValueError when the chosen box is empty.
@@ -199,14 +214,15 @@ def extract_crop(frame: Frame, instance: InstanceGT, bbox_min: np.ndarray, bbox_
     interp = cv2.INTER_AREA if side >= n else cv2.INTER_LINEAR
     rgb = cv2.resize(rgb_win, (n, n), interpolation=interp)
     A = window_affine(x0, y0, side, n)
-    xyz, mask = sample_surface(frame.xyz, frame.visib_mask(instance.instance_id),
-                               apply_affine(A, crop_pixel_grid(n).reshape(-1, 2)).reshape(n, n, 2))
+    positions = apply_affine(A, crop_pixel_grid(n).reshape(-1, 2)).reshape(n, n, 2)
+    xyz, mask = sample_surface(frame.xyz, frame.visib_mask(instance.instance_id), positions)
     xyz_n = np.clip(normalise_xyz(xyz, bbox_min, bbox_size), 0.0, 1.0).astype(np.float32)
     xyz_n[~mask] = 0.0
     return Crop(rgb=np.ascontiguousarray(rgb), xyz=xyz_n, mask=mask, crop_to_image=A,
                 K=np.asarray(frame.K, np.float64), T_m2c=np.asarray(instance.T_m2c, np.float64),
                 obj_id=int(instance.obj_id), variant_id=int(instance.variant_id), instance_id=int(instance.instance_id),
-                image_width=int(frame.rgb.shape[1]))
+                image_width=int(frame.rgb.shape[1]),
+                depth=sample_nearest(np.asarray(frame.depth, np.float32), positions) if depth else None)
 
 
 def qualifies(instance: InstanceGT, config: CropConfig) -> bool:

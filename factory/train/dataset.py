@@ -38,6 +38,7 @@ from typing import Any, Optional, Protocol, runtime_checkable
 
 import numpy as np
 import torch
+import trimesh
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
@@ -58,6 +59,9 @@ class ObjectEntry:
     symmetries_discrete : (K, 4, 4) float64, metres; ``T`` with ``model(T p) == model(p)``
         (BOP models_info ``symmetries_discrete``, identity not required).
     symmetries_continuous : tuple of {"axis": (3,), "offset": (3,) metres} (BOP style).
+    surface : (M, 3) float64 metres, points spread over the surface by area, and
+        surface_normals (M, 3) their faces' unit normals (``surface_samples``; what depth is
+        registered against, ``rgbd``); empty: ``points`` stand in, without normals.
     """
 
     obj_id: int
@@ -68,10 +72,22 @@ class ObjectEntry:
     symmetries_discrete: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
     symmetries_continuous: tuple = ()
     name: str = ""
+    surface: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    surface_normals: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
     @property
     def is_symmetric(self) -> bool:
         return len(self.symmetries_discrete) > 0 or len(self.symmetries_continuous) > 0
+
+    @property
+    def surface_points(self) -> np.ndarray:
+        """``surface``, or ``points`` where it is empty."""
+        return self.surface if len(self.surface) else self.points
+
+    @property
+    def normals_of_surface_points(self) -> Optional[np.ndarray]:
+        """The normals of ``surface_points``, None when they are the bare ``points``."""
+        return self.surface_normals if len(self.surface) and len(self.surface_normals) == len(self.surface) else None
 
     @classmethod
     def from_model(cls, model, max_points: int = 2000) -> "ObjectEntry":
@@ -81,7 +97,23 @@ class ObjectEntry:
                    bbox_size=np.array(model.info.size, np.float64), diameter=float(model.info.diameter),
                    points=np.array(model.vertices[::step], np.float64),
                    symmetries_discrete=np.array(model.symmetries_discrete, np.float64).reshape(-1, 4, 4),
-                   symmetries_continuous=tuple(model.symmetries_continuous), name=model.name)
+                   symmetries_continuous=tuple(model.symmetries_continuous), name=model.name,
+                   **surface_samples(model.vertices, model.faces))
+
+
+SURFACE_SAMPLES = 3000
+
+
+def surface_samples(vertices: np.ndarray, faces: np.ndarray, count: int = SURFACE_SAMPLES) -> dict:
+    """``ObjectEntry``'s surface and surface_normals: (count, 3) float64 points drawn uniformly by
+    area over a mesh (seeded: the same points every time) and their faces' unit normals; empty
+    for a mesh without faces."""
+    if len(faces) == 0:
+        return {}
+    mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces), process=False)
+    points, face = trimesh.sample.sample_surface(mesh, count, seed=0)
+    return {"surface": np.asarray(points, np.float64),
+            "surface_normals": np.asarray(mesh.face_normals[face], np.float64)}
 
 
 @runtime_checkable
@@ -435,8 +467,10 @@ class EpochSampler(torch.utils.data.Sampler):
 
 def crop_tensors(crop: Crop) -> dict[str, torch.Tensor]:
     """Channel-first tensors of a crop: rgb (3, N, N) float32 in [0, 1], xyz (3, N, N) float32,
-    mask (1, N, N) float32, crop_to_image (2, 3), K (3, 3), T_m2c (4, 4) float64."""
-    return {
+    mask (1, N, N) float32, crop_to_image (2, 3), K (3, 3), T_m2c (4, 4) float64; depth (N, N)
+    float32 metres where the crop has it."""
+    depth = {} if crop.depth is None else {"depth": torch.from_numpy(np.ascontiguousarray(crop.depth, np.float32))}
+    return depth | {
         "rgb": torch.from_numpy(np.ascontiguousarray(crop.rgb.transpose(2, 0, 1))).float().div_(255.0),
         "xyz": torch.from_numpy(np.ascontiguousarray(crop.xyz.transpose(2, 0, 1))).float(),
         "mask": torch.from_numpy(crop.mask[None].astype(np.float32)),
@@ -465,17 +499,18 @@ class CropDataset(torch.utils.data.Dataset):
     augmented with a generator derived from (seed, epoch, i). ``cache=True`` keeps the plain
     crops in memory once extracted (``precompute()`` fills it in this process, before workers
     fork, so they share it); otherwise each sample reads its frame (the last frame read is
-    kept per process).
+    kept per process). ``depth=True`` cuts the crops with their depth (``crops.Crop.depth``;
+    evaluation from RGB-D).
     """
 
     def __init__(self, source: FrameSource, refs: Sequence[CropRef], crop: CropConfig,
                  augment: Optional[AugmentConfig] = None, *, seed: int, n_continuous: int = 8,
                  max_symmetries: int = 64, cache: bool = False, symmetries: str = "declared",
-                 half_turn_tolerance: float = SHAPE_TOLERANCE):
+                 half_turn_tolerance: float = SHAPE_TOLERANCE, depth: bool = False):
         if symmetries not in ("declared", "shape"):
             raise ValueError(f"symmetries must be 'declared' or 'shape', got {symmetries!r}")
         self.source, self.refs, self.crop_config, self.augment = source, list(refs), crop, augment
-        self.seed, self.cache = seed, cache
+        self.seed, self.cache, self.depth = seed, cache, depth
         syms = {}
         for obj_id, entry in source.objects.items():
             alternatives = with_shape_symmetries(entry, half_turn_tolerance) if symmetries == "shape" else entry
@@ -511,7 +546,7 @@ class CropDataset(torch.utils.data.Dataset):
         if inst is None:
             raise KeyError(f"frame {ref.index} has no instance {ref.instance_id} (instances() and frame() disagree)")
         entry = self.source.objects[ref.obj_id]
-        crop = extract_crop(frame, inst, entry.bbox_min, entry.bbox_size, self.crop_config)
+        crop = extract_crop(frame, inst, entry.bbox_min, entry.bbox_size, self.crop_config, depth=self.depth)
         if self.cache:
             self._crops[i] = crop
         return crop

@@ -12,6 +12,7 @@ from typing import Optional
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from factory.config import require, require_choice
 from factory.train.augment import AugmentConfig
@@ -22,6 +23,7 @@ from factory.train.losses import LossConfig, masked_flip_logits, per_pixel_error
 from factory.train.metrics import coordinate_error_255, pose_record
 from factory.train.model import ModelConfig
 from factory.train.pose import PnPConfig, correspondences, pose_from_prediction, translation_from_site
+from factory.train.rgbd import RGBDConfig, backproject, depth_at, observed_depth, pose_from_depth
 from factory.rng import derive_rng
 
 
@@ -80,6 +82,7 @@ class TrainConfig:
 
     cache : keep the plain crops in memory (extracted once, before training).
     bend : the bend fit of deformed test crops (evaluation only).
+    rgbd : the pose of every test crop from its depth too (evaluation only).
     """
 
     seed: int = 0
@@ -93,6 +96,7 @@ class TrainConfig:
     pnp: PnPConfig = field(default_factory=PnPConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     bend: BendFitConfig = field(default_factory=BendFitConfig)
+    rgbd: RGBDConfig = field(default_factory=RGBDConfig)
 
     def __post_init__(self):
         require(self.seed >= 0, "seed", f"{self.seed} must be >= 0")
@@ -176,7 +180,8 @@ def unflip(xyz: np.ndarray, sym_A: np.ndarray, sym_b: np.ndarray, flips: np.ndar
 def evaluate_poses(model: torch.nn.Module, loader, objects: Mapping[int, ObjectEntry], pnp: PnPConfig,
                    device: torch.device, *, seed: int = 0, n_samples: int = 0,
                    shapes: Optional[Callable[[int, int], Optional[VariantShape]]] = None,
-                   bend: BendFitConfig = BendFitConfig()) -> tuple[list[dict], list[dict]]:
+                   bend: BendFitConfig = BendFitConfig(),
+                   rgbd: Optional[RGBDConfig] = None) -> tuple[list[dict], list[dict]]:
     """Per-crop records (obj_id, variant_id, item, pose errors, T_est (4x4 nested list, metres, or
     None), n_inliers, coord_err (3,) in 0-255; with a
     translation head the pose takes its translation from the SITE and ``pnp_te_mm`` /
@@ -193,8 +198,14 @@ def evaluate_poses(model: torch.nn.Module, loader, objects: Mapping[int, ObjectE
     head the coordinates are mapped back through the predicted alternative (``unflip``) before
     anything else, and records add ``flip`` (that alternative) and ``flip_ok`` (whether it is the
     one the raw coordinates match best on the true visible pixels).
+    With ``rgbd`` and crops that carry depth (any pixel of it), records add ``rgbd``: the errors (``pose_record``),
+    T_est, n_inliers and reason of ``rgbd.pose_from_depth`` on the same correspondences, the
+    crop's depth passed through the configured sensor model (seeded by (seed, item)); a crop
+    with a ``bend`` fit also gets ``rgbd["bend"]``, the fit from the RGB-D pose with the depth's
+    3D residuals (``bendfit.fit_bend(camera_pts=...)``).
     """
     n_bent = 0
+    trees = {}
     shape_syms = {obj_id: shape_symmetries(entry) for obj_id, entry in objects.items()}
     model.eval()
     records, samples = [], []
@@ -246,6 +257,23 @@ def evaluate_poses(model: torch.nn.Module, loader, objects: Mapping[int, ObjectE
                     if start is not None and len(pts) >= pnp.min_points:
                         rec[key] = bend_record(pts, img, K, frame, start, T_gt, shape, bend,
                                                rng=derive_rng(seed, "bend-fit", item))
+            if rgbd is not None and rgbd.enabled and "depth" in batch and bool((batch["depth"][k] > 0).any()):
+                pts, img, _ = correspondences(xyz[k], mask[k], A, entry.bbox_min, entry.bbox_size, error=err[k],
+                                              config=pnp)
+                z = depth_at(img, A, observed_depth(batch["depth"][k].numpy(), rgbd,
+                                                    rng=derive_rng(seed, "depth-noise", item)))
+                tree = trees.setdefault(obj_id, cKDTree(entry.surface_points))
+                fit = pose_from_depth(pts, img, z, K, entry.surface_points, entry.diameter, rgbd,
+                                      rng=derive_rng(seed, "rgbd", item), tree=tree,
+                                      normals=entry.normals_of_surface_points)
+                rec["rgbd"] = pose_record(fit.T_m2c, T_gt, entry, shape=shape_syms[obj_id]) | {
+                    "T_est": None if fit.T_m2c is None else fit.T_m2c.tolist(), "n_points": fit.n_points,
+                    "n_inliers": fit.n_inliers, "reason": fit.reason}
+                if "bend" in rec and fit.ok:
+                    rec["rgbd"]["bend"] = bend_record(pts, img, K, object_chain_frame(entry.bbox_min, entry.bbox_size,
+                                                                                      bend.axis),
+                                                      fit.T_m2c, T_gt, shape, bend, camera_pts=backproject(img, z, K),
+                                                      rng=derive_rng(seed, "bend-fit", item))
             if flips is not None:
                 rec.update(flip=int(flips[k]), flip_ok=bool(flips[k] == matched[k]))
             rec.update(obj_id=obj_id, variant_id=int(batch["variant_id"][k]), item=item, reason=est.reason,

@@ -257,7 +257,7 @@ class BopDataset:
 
 def load_objects(root: Path, variants: Mapping[int, dict], max_points: int = 2000) -> Dict[int, Any]:
     """``ObjectEntry`` per object of ``root/models`` (base objects only when ``variants`` maps ids)."""
-    from factory.train.dataset import ObjectEntry  # imports torch: only when a trainer asks for the objects
+    from factory.train.dataset import ObjectEntry, surface_samples  # imports torch: only when a trainer asks
 
     path = Path(root) / MODELS_INFO
     infos = int_keys(read_json(path), str(path))
@@ -265,7 +265,7 @@ def load_objects(root: Path, variants: Mapping[int, dict], max_points: int = 200
     for bop_id, info in sorted(infos.items()):
         if bop_id in variants and int(variants[bop_id]["variant_id"]) >= 0:
             continue
-        vertices, _ = read_ply_mesh(Path(root) / MODELS_DIR / f"obj_{bop_id:06d}.ply")
+        vertices, faces = read_ply_mesh(Path(root) / MODELS_DIR / f"obj_{bop_id:06d}.ply")
         step = max(1, len(vertices) // max_points)
         try:
             lo = np.array([info["min_x"], info["min_y"], info["min_z"]], np.float64) / 1000.0
@@ -282,7 +282,8 @@ def load_objects(root: Path, variants: Mapping[int, dict], max_points: int = 200
         name = str(variants.get(bop_id, {}).get("name", f"obj_{bop_id:06d}"))
         out[bop_id] = ObjectEntry(obj_id=bop_id, bbox_min=lo, bbox_size=size, diameter=dia,
                                   points=vertices[::step] / 1000.0, symmetries_discrete=discrete,
-                                  symmetries_continuous=continuous, name=name)
+                                  symmetries_continuous=continuous, name=name,
+                                  **surface_samples(vertices / 1000.0, faces))
     return out
 
 

@@ -39,18 +39,20 @@ def test_forge_eval_on_forge_train_predictions_equals_its_report(bop_folder, tmp
     metrics = run_training(str(bop_folder), open_frame_source(str(bop_folder)), tiny_config(), str(tmp_path),
                            torch.device("cpu"), keep_checkpoints=0)
     assert metrics["bop"]["n_targets"] == metrics["crops"]["test"] > 0
-    out = tmp_path / "scores.json"
-    assert run([str(tmp_path / "results.csv"), str(bop_folder), "--split", "train_pbr",
-                "--targets", str(tmp_path / "targets.json"), "--out", str(out)]) == 0
-    scores = json.loads(out.read_text())
-    ours = json.loads((tmp_path / "metrics.json").read_text())["bop"]
-    assert scores["n_targets"] == ours["n_targets"] and scores["n_paired"] == ours["n_paired"]
-    for key in ("ar_mssd", "ar_mspd", "add_recall"):
-        assert scores[key] == pytest.approx(ours[key])
-    assert scores["recall_mssd"] == pytest.approx(ours["recall_mssd"])
-    assert set(scores["per_object"]) == set(ours["per_object"])
-    for key in ("mssd_mm", "te_mm", "re_deg"):
-        assert scores[key]["median"] == pytest.approx(ours[key]["median"], rel=1e-9)
+    written = json.loads((tmp_path / "metrics.json").read_text())
+    assert "rgbd" in written  # the BOP folder has depth: the RGB-D estimates are scored too
+    for results, ours in (("results.csv", written["bop"]), ("results_rgbd.csv", written["rgbd"]["bop"])):
+        out = tmp_path / f"{results}.json"
+        assert run([str(tmp_path / results), str(bop_folder), "--split", "train_pbr",
+                    "--targets", str(tmp_path / "targets.json"), "--out", str(out)]) == 0
+        scores = json.loads(out.read_text())
+        assert scores["n_targets"] == ours["n_targets"] and scores["n_paired"] == ours["n_paired"]
+        for key in ("ar_mssd", "ar_mspd", "add_recall"):
+            assert scores[key] == pytest.approx(ours[key])
+        assert scores["recall_mssd"] == pytest.approx(ours["recall_mssd"])
+        assert set(scores["per_object"]) == set(ours["per_object"])
+        for key in ("mssd_mm", "te_mm", "re_deg"):
+            assert scores[key]["median"] == pytest.approx(ours[key]["median"], rel=1e-9)
 
 
 def _gt_results(folder, shift_mm=0.0):

@@ -16,7 +16,7 @@ from factory.train.coordinates import RenderedCoordinates
 from jobs.common import CONF_DIR, JobFailed, stage_config
 from jobs.export_bop import export
 from jobs.fanout import ClusterConfig
-from jobs.train import HEADLINE, run_training
+from jobs.train import HEADLINE, rgbd_records, run_training
 from jobs import train_data
 from jobs.train_data import deformed_only, open_frame_source
 from storage.images import read_image
@@ -98,6 +98,8 @@ def test_forge_train_cli_writes_metrics_and_figures(tmp_path):
     assert metrics["pose_found"] == 0 or "pnp_te_mm" in metrics["overall"]  # SITE translation; PnP's kept
     assert "flip_accuracy" in metrics["overall"] and "median_re_shape_deg" in metrics  # the CPU default's flip head
     assert metrics["steps"] >= 1 and metrics["frames"]["train"] >= 1
+    assert metrics["rgbd"]["n"] == metrics["n"] and (out / "results_rgbd.csv").is_file()  # the frames have depth
+    assert "from RGB-D" in result.stdout + result.stderr
     assert (out / "checkpoints" / "last.pt").is_file() and (out / "checkpoints" / "epoch_001.pt").is_file()
     assert "epoch 1/1" in result.stdout + result.stderr
     assert not (tmp_path / "outputs").exists()
@@ -207,3 +209,13 @@ def test_bend_fits_only_deformed_variants():
     lookup = deformed_only(lambda obj_id, variant_id: shapes[variant_id])
     assert lookup(3, -1) is None and lookup(3, 0) is None  # canonical; a deform=none variant
     assert lookup(3, 1) is shapes[1]
+
+
+def test_rgbd_records_stand_in_for_the_rgb_ones_and_a_crop_without_depth_counts_as_missed(source):
+    rgb = {"obj_id": 4, "variant_id": -1, "item": 0, "found": True, "te_mm": 50.0, "re_deg": 30.0, "T_est": None,
+           "bend": {"vertex_mm": 1.0}, "pnp_te_mm": 80.0}
+    assert rgbd_records([rgb], source.objects) == []  # a source without depth: no RGB-D figures at all
+    with_depth = rgb | {"item": 1, "rgbd": {"found": True, "te_mm": 2.0, "re_deg": 1.0, "T_est": None, "n_points": 9}}
+    first, second = rgbd_records([rgb, with_depth], source.objects)
+    assert not first["found"] and first["reason"] == "no depth in the crop" and "bend" not in first
+    assert second["te_mm"] == 2.0 and second["item"] == 1 and "pnp_te_mm" not in second and "rgbd" not in second

@@ -57,6 +57,22 @@ def test_robust_loss_ignores_outlying_correspondences():
                                       T, true)) > 2.0
 
 
+@pytest.mark.parametrize("obj_id,seed", [(4, 0), (6, 1)])
+def test_depth_holds_the_fit_where_noisy_coordinates_let_pixels_drift(obj_id, seed):
+    """Coordinates 8 mm off per point (a good network's): from pixels alone the fitted bent model
+    lands centimetres off; the depth's 3D residuals keep it within a few millimetres."""
+    model, frame, chain, true, T, image, T_rigid = bent_view(obj_id, seed)
+    noisy = model.vertices + np.random.default_rng(seed).normal(0, 0.008, model.vertices.shape)
+    seen = true @ T[:3, :3].T + T[:3, 3]
+    errors = {}
+    for name, camera_pts in (("pixels", None), ("depth", seen)):
+        fit = fit_bend(noisy, image, K, frame, T_rigid, BendFitConfig(n_bones=6), rng=np.random.default_rng(0),
+                       camera_pts=camera_pts)
+        errors[name] = np.median(vertex_errors_mm(fit.T_m2c, bent_points(model.vertices, fit.deflections, frame, 1.0),
+                                                  T, true))
+    assert errors["depth"] < 4.0 and errors["pixels"] > 10.0
+
+
 def test_config_errors_name_the_key():
     with pytest.raises(ConfigError, match="loss"):
         BendFitConfig(loss="l2")

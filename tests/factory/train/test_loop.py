@@ -9,6 +9,7 @@ from factory.train.loop import OptimConfig, TrainConfig, evaluate_losses, evalua
 from factory.train.losses import LossConfig, masked_flip_logits, pix2pose_loss
 from factory.train.metrics import summarize
 from factory.train.pose import PnPConfig
+from factory.train.rgbd import RGBDConfig
 from factory.train.model import ModelConfig, Pix2PoseNet
 
 
@@ -129,3 +130,23 @@ def test_flip_head_gives_per_object_logits_and_is_trained_by_cross_entropy(tiny_
     assert torch.isinf(masked[torch.arange(ds.n_sym)[None] >= count[:, None]]).all()
     _, off = pix2pose_loss(out, batch, LossConfig(flip_weight=0.0))
     assert "flip" not in off
+
+
+def test_crops_with_depth_get_an_rgbd_pose_from_the_same_coordinates(tiny_source):
+    """Perfect coordinates shrunk towards the object's centre (what an uncertain net predicts):
+    PnP puts the object centimetres off, the RGB-D pose on the crops' (noisy) depth does not."""
+    config = CropConfig(size=64)
+    ds = CropDataset(tiny_source, index_crops(tiny_source, config), config, seed=0, cache=True, depth=True)
+    loader = torch.utils.data.DataLoader(ds, batch_size=len(ds))
+    batch = next(iter(loader))
+    mask = batch["mask"]
+    shrunk = (0.5 + 0.8 * (batch["xyz"] - 0.5)) * mask
+    outputs = {"xyz": shrunk, "mask_logit": mask * 20 - 10, "error": torch.zeros_like(mask)}
+    records, _ = evaluate_poses(ReplayNet([outputs]), loader, tiny_source.objects, PnPConfig(), torch.device("cpu"),
+                                rgbd=RGBDConfig())
+    assert all(r["rgbd"]["found"] for r in records)
+    assert np.median([r["te_mm"] for r in records if r["found"]]) > 20.0
+    assert np.median([r["rgbd"]["te_mm"] for r in records]) < 2.0
+    assert np.median([r["rgbd"]["re_deg"] for r in records]) < 1.0
+    plain, _ = evaluate_poses(ReplayNet([outputs]), loader, tiny_source.objects, PnPConfig(), torch.device("cpu"))
+    assert not any("rgbd" in r for r in plain)
