@@ -23,6 +23,7 @@ import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Optional
 
 import hydra
 import numpy as np
@@ -249,10 +250,34 @@ def rgbd_records(records: list[dict], objects) -> list[dict]:
             for r in records]
 
 
-def load_init(init: str, model: torch.nn.Module, fingerprint: dict, device: torch.device) -> torch.nn.Module:
+def stored_alternatives(dataset: CropDataset) -> dict:
+    """The flip head's classes as a checkpoint stores them: {"obj_id": {"A": ..., "b": ...}}."""
+    return {str(k): {"A": A.tolist(), "b": b.tolist()} for k, (A, b) in sorted(dataset.alternatives().items())}
+
+
+def alternatives_mismatch(stored: Optional[dict], dataset: CropDataset) -> Optional[str]:
+    """Why a flip head trained with the ``stored`` alternatives cannot be read with ``dataset``'s
+    (its classes would name other rotations: an object's shape alternatives differ, e.g. another
+    model of it or another ``flip_tolerance``), or None. A checkpoint without them passes."""
+    if not stored:
+        return None
+    for obj_id, (A, b) in sorted(dataset.alternatives().items()):
+        theirs = stored.get(str(obj_id))
+        if theirs is None:
+            continue
+        A_t, b_t = np.asarray(theirs["A"], np.float32), np.asarray(theirs["b"], np.float32)
+        if A_t.shape != A.shape or not (np.allclose(A_t, A, atol=1e-4) and np.allclose(b_t, b, atol=1e-4)):
+            return (f"object {obj_id}'s shape alternatives differ ({len(A_t)} there, {len(A)} here, or other "
+                    "rotations): the flip head's classes would name other rotations")
+    return None
+
+
+def load_init(init: str, model: torch.nn.Module, fingerprint: dict, device: torch.device,
+              dataset: Optional[CropDataset] = None) -> torch.nn.Module:
     """``model`` with the weights of checkpoint ``init`` (a .pt file or a forge-train out_dir,
     whose checkpoints/last.pt is used). ConfigError('init', ...) when it is missing or was
-    trained with another network (the differing ``model.*`` / ``crop.size`` keys named)."""
+    trained with another network (the differing ``model.*`` / ``crop.size`` keys named), or,
+    given the ``dataset`` it will read, when its flip head was trained on other alternatives."""
     path = Path(init)
     if path.is_dir():
         path = path / "checkpoints" / "last.pt"
@@ -264,6 +289,9 @@ def load_init(init: str, model: torch.nn.Module, fingerprint: dict, device: torc
     if diff:
         raise ConfigError("init", f"{path} holds another network: " + ", ".join(
             f"train.{k} {theirs.get(k)!r} there, {fingerprint[k]!r} here" for k in diff))
+    mismatch = alternatives_mismatch(state.get("alternatives"), dataset) if dataset is not None else None
+    if mismatch:
+        raise ConfigError("init", f"{path}: {mismatch}")
     model.load_state_dict(state["model"])
     return model
 
@@ -319,7 +347,7 @@ def run_training(data: str, source: FrameSource, config: TrainConfig, out_dir: s
     history, start_epoch = [], 0
     last = ckpt_dir / "last.pt"
     if init and not last.is_file():
-        load_init(init, model, fingerprint, device)
+        load_init(init, model, fingerprint, device, datasets["train"] if config.model.flip_head else None)
         log.info("initialised from %s", init)
     if last.is_file():
         state = torch.load(last, map_location=device, weights_only=False)
@@ -328,6 +356,9 @@ def run_training(data: str, source: FrameSource, config: TrainConfig, out_dir: s
         if diff:
             lines = ", ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in sorted(diff.items()))
             raise JobFailed(f"{out_dir} holds a run with another config; not resuming ({lines}); use a new out_dir")
+        mismatch = config.model.flip_head and alternatives_mismatch(state.get("alternatives"), datasets["train"])
+        if mismatch:
+            raise JobFailed(f"{last}: {mismatch}; not resuming, use a new out_dir")
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
@@ -357,6 +388,8 @@ def run_training(data: str, source: FrameSource, config: TrainConfig, out_dir: s
         state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
                  "epoch": epoch + 1, "history": history, "torch_rng": torch.get_rng_state(),
                  "fingerprint": fingerprint}
+        if config.model.flip_head:
+            state["alternatives"] = stored_alternatives(datasets["train"])
         _save_checkpoint(last, state)
         if keep_checkpoints > 0:
             _save_checkpoint(ckpt_dir / f"epoch_{epoch + 1:03d}.pt", state)
@@ -375,7 +408,7 @@ def run_training(data: str, source: FrameSource, config: TrainConfig, out_dir: s
     write_targets(out / "targets.json", targets)
     if init:
         initial = load_init(init, Pix2PoseNet(config.model, **network).to(device), fingerprint,
-                            device)
+                            device, datasets["train"] if config.model.flip_head else None)
         before, *_ = evaluate_model(initial, source, datasets["test"], test_loader, config, device, names)
         metrics["before"] = {k: before[k] for k in HEADLINE}
         metrics["init"] = init

@@ -529,6 +529,11 @@ class CropDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.refs)
 
+    def alternatives(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """obj_id -> (A (S, 3, 3), b (S, 3)) float32, the object's own alternatives (unpadded):
+        what a flip head's classes mean, row for row."""
+        return {k: (A[:self._sym_count[k]], b[:self._sym_count[k]]) for k, (A, b) in self._sym.items()}
+
     def _frame(self, index: int) -> Frame:
         if index not in self._frames:
             self._frames[index] = self.source.frame(index)

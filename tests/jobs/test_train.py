@@ -219,3 +219,21 @@ def test_rgbd_records_stand_in_for_the_rgb_ones_and_a_crop_without_depth_counts_
     first, second = rgbd_records([rgb, with_depth], source.objects)
     assert not first["found"] and first["reason"] == "no depth in the crop" and "bend" not in first
     assert second["te_mm"] == 2.0 and second["item"] == 1 and "pnp_te_mm" not in second and "rgbd" not in second
+
+
+@pytest.mark.slow
+def test_a_flip_head_is_not_read_with_other_alternatives(source, tmp_path):
+    """The flip head's classes are indices into each object's shape alternatives, which the
+    checkpoint stores: a resumption or a fine-tuning start whose alternatives differ is refused."""
+    cpu = torch.device("cpu")
+    flip = TrainConfig(**{**tiny_config(1).__dict__, "model": ModelConfig(base_channels=8, depth=2, flip_head=True)})
+    run_training(SPEC, source, flip, str(tmp_path / "a"), cpu)
+    last = tmp_path / "a" / "checkpoints" / "last.pt"
+    state = torch.load(last, weights_only=False)
+    assert set(state["alternatives"]) == {"4", "6"} and len(state["alternatives"]["6"]["A"]) >= 2
+    state["alternatives"]["6"]["A"] = state["alternatives"]["6"]["A"][::-1]  # the classes in another order
+    torch.save(state, last)
+    with pytest.raises(JobFailed, match="object 6's shape alternatives differ"):
+        run_training(SPEC, source, flip, str(tmp_path / "a"), cpu)
+    with pytest.raises(ConfigError, match="init.*object 6"):
+        run_training(SPEC, source, flip, str(tmp_path / "b"), cpu, init=str(tmp_path / "a"))
