@@ -347,7 +347,7 @@ def run_training(data: str, source: FrameSource, config: TrainConfig, out_dir: s
     history, start_epoch = [], 0
     last = ckpt_dir / "last.pt"
     if init and not last.is_file():
-        load_init(init, model, fingerprint, device, datasets["train"] if config.model.flip_head else None)
+        load_init(init, model, fingerprint, device, datasets["train"])
         log.info("initialised from %s", init)
     if last.is_file():
         state = torch.load(last, map_location=device, weights_only=False)
@@ -356,7 +356,7 @@ def run_training(data: str, source: FrameSource, config: TrainConfig, out_dir: s
         if diff:
             lines = ", ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in sorted(diff.items()))
             raise JobFailed(f"{out_dir} holds a run with another config; not resuming ({lines}); use a new out_dir")
-        mismatch = config.model.flip_head and alternatives_mismatch(state.get("alternatives"), datasets["train"])
+        mismatch = alternatives_mismatch(state.get("alternatives"), datasets["train"])
         if mismatch:
             raise JobFailed(f"{last}: {mismatch}; not resuming, use a new out_dir")
         model.load_state_dict(state["model"])
@@ -407,9 +407,10 @@ def run_training(data: str, source: FrameSource, config: TrainConfig, out_dir: s
             write_results(out / file, estimates[kind])
     write_targets(out / "targets.json", targets)
     if init:
-        initial = load_init(init, Pix2PoseNet(config.model, **network).to(device), fingerprint,
-                            device, datasets["train"] if config.model.flip_head else None)
-        before, *_ = evaluate_model(initial, source, datasets["test"], test_loader, config, device, names)
+        initial = load_init(init, Pix2PoseNet(config.model, **network).to(device), fingerprint, device,
+                            datasets["train"])
+        rgb_only = dataclasses.replace(config, rgbd=dataclasses.replace(config.rgbd, enabled=False))
+        before, *_ = evaluate_model(initial, source, datasets["test"], test_loader, rgb_only, device, names)
         metrics["before"] = {k: before[k] for k in HEADLINE}
         metrics["init"] = init
         log.info("before fine-tuning: %s", ", ".join(f"{k} {_fmt(before[k])}" for k in HEADLINE))

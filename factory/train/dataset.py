@@ -374,7 +374,9 @@ def _scene_draws(seed: int, stage: str, scenes: Sequence) -> dict:
         if ints is None:
             draws[scene] = _hash_draw(seed, stage, scene)
         else:
-            step = steps.setdefault(len(ints), _kronecker_steps(len(ints)))
+            if len(ints) not in steps:
+                steps[len(ints)] = _kronecker_steps(len(ints))
+            step = steps[len(ints)]
             draws[scene] = float((offset + np.dot(np.asarray(ints, np.float64), step)) % 1.0)
     return draws
 

@@ -205,8 +205,9 @@ def evaluate_poses(model: torch.nn.Module, loader, objects: Mapping[int, ObjectE
     3D residuals (``bendfit.fit_bend(camera_pts=...)``).
     """
     n_bent = 0
-    trees = {}
     shape_syms = {obj_id: shape_symmetries(entry) for obj_id, entry in objects.items()}
+    use_depth = rgbd is not None and rgbd.enabled
+    trees = {obj_id: cKDTree(entry.surface_points) for obj_id, entry in objects.items()} if use_depth else {}
     model.eval()
     records, samples = [], []
     total = len(loader.dataset) if hasattr(loader, "dataset") else 0
@@ -244,35 +245,32 @@ def evaluate_poses(model: torch.nn.Module, loader, objects: Mapping[int, ObjectE
                 T_est[:3, 3] = translation_from_site(site[k], K, A, xyz.shape[1], entry.diameter)
             rec = pose_record(T_est, T_gt, entry, shape=shape_syms[obj_id])
             rec.update(pnp_only)
+            pts, img, _ = correspondences(xyz[k], mask[k], A, entry.bbox_min, entry.bbox_size, error=err[k],
+                                          config=pnp)
             shape = shapes(obj_id, int(batch["variant_id"][k])) if shapes is not None and bend.enabled else None
             if shape is not None and (bend.max_crops == 0 or n_bent < bend.max_crops):
                 n_bent += 1
                 frame = object_chain_frame(entry.bbox_min, entry.bbox_size, bend.axis)
                 oracle = pose_from_prediction(gt_xyz, gt_mask, A, K, entry.bbox_min, entry.bbox_size, config=pnp,
                                               seed=seed * 1_000_003 + item)
-                for key, start, (coords, fg, conf) in (("bend", T_est, (xyz[k], mask[k], err[k])),
-                                                       ("bend_oracle", oracle.T_m2c, (gt_xyz, gt_mask, None))):
-                    pts, img, _ = correspondences(coords, fg, A, entry.bbox_min, entry.bbox_size, error=conf,
-                                                  config=pnp)
-                    if start is not None and len(pts) >= pnp.min_points:
-                        rec[key] = bend_record(pts, img, K, frame, start, T_gt, shape, bend,
+                true_pts, true_img, _ = correspondences(gt_xyz, gt_mask, A, entry.bbox_min, entry.bbox_size, config=pnp)
+                for key, start, (fit_pts, fit_img) in (("bend", T_est, (pts, img)),
+                                                       ("bend_oracle", oracle.T_m2c, (true_pts, true_img))):
+                    if start is not None and len(fit_pts) >= pnp.min_points:
+                        rec[key] = bend_record(fit_pts, fit_img, K, frame, start, T_gt, shape, bend,
                                                rng=derive_rng(seed, "bend-fit", item))
-            if rgbd is not None and rgbd.enabled and "depth" in batch and bool((batch["depth"][k] > 0).any()):
-                pts, img, _ = correspondences(xyz[k], mask[k], A, entry.bbox_min, entry.bbox_size, error=err[k],
-                                              config=pnp)
+            if use_depth and "depth" in batch and bool((batch["depth"][k] > 0).any()):
                 z = depth_at(img, A, observed_depth(batch["depth"][k].numpy(), rgbd,
                                                     rng=derive_rng(seed, "depth-noise", item)))
-                tree = trees.setdefault(obj_id, cKDTree(entry.surface_points))
                 fit = pose_from_depth(pts, img, z, K, entry.surface_points, entry.diameter, rgbd,
-                                      rng=derive_rng(seed, "rgbd", item), tree=tree,
+                                      rng=derive_rng(seed, "rgbd", item), tree=trees[obj_id],
                                       normals=entry.normals_of_surface_points)
                 rec["rgbd"] = pose_record(fit.T_m2c, T_gt, entry, shape=shape_syms[obj_id]) | {
                     "T_est": None if fit.T_m2c is None else fit.T_m2c.tolist(), "n_points": fit.n_points,
                     "n_inliers": fit.n_inliers, "reason": fit.reason}
                 if "bend" in rec and fit.ok:
-                    rec["rgbd"]["bend"] = bend_record(pts, img, K, object_chain_frame(entry.bbox_min, entry.bbox_size,
-                                                                                      bend.axis),
-                                                      fit.T_m2c, T_gt, shape, bend, camera_pts=backproject(img, z, K),
+                    rec["rgbd"]["bend"] = bend_record(pts, img, K, frame, fit.T_m2c, T_gt, shape, bend,
+                                                      camera_pts=backproject(img, z, K),
                                                       rng=derive_rng(seed, "bend-fit", item))
             if flips is not None:
                 rec.update(flip=int(flips[k]), flip_ok=bool(flips[k] == matched[k]))

@@ -22,7 +22,7 @@ from scipy.spatial.transform import Rotation
 
 from factory.config import require
 from factory.sensor import sensor_depth
-from factory.train.crops import apply_affine, invert_affine
+from factory.train.crops import apply_affine, invert_affine, sample_nearest
 from factory.train.pose import PoseEstimate
 
 
@@ -74,12 +74,8 @@ def observed_depth(depth: np.ndarray, config: RGBDConfig, *, rng: np.random.Gene
 def depth_at(image_pts: np.ndarray, crop_to_image: np.ndarray, crop_depth: np.ndarray) -> np.ndarray:
     """(P,) the crop's depth at image points that are crop pixel centres mapped to the image
     (``pose.correspondences``' pixels), 0 where none."""
-    n = crop_depth.shape[0]
-    uv = np.round(apply_affine(invert_affine(np.asarray(crop_to_image, np.float64)), image_pts)).astype(np.int64)
-    inside = np.all((uv >= 0) & (uv < n), axis=1)
-    z = np.zeros(len(image_pts), np.float64)
-    z[inside] = crop_depth[uv[inside, 1], uv[inside, 0]]
-    return z
+    crop_pts = apply_affine(invert_affine(np.asarray(crop_to_image, np.float64)), np.asarray(image_pts, np.float64))
+    return sample_nearest(crop_depth, crop_pts).astype(np.float64)
 
 
 def backproject(image_pts: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
