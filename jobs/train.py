@@ -435,9 +435,10 @@ def run_training(data: str, source: FrameSource, config: TrainConfig, out_dir: s
                  "AR_MSSD %.3f, AR_MSPD %.3f, pose found %.3f; wrote results_rgbd.csv", config.rgbd.depth_noise_mm,
                  _fmt(d["median_te_mm"]), _fmt(d["median_re_deg"]), d["add_recall"], d["ar_mssd"], d["ar_mspd"],
                  d["pose_found"])
-    for fit in ("bend", "bend_oracle"):
-        if fit in metrics["overall"]:
-            b = metrics["overall"][fit]
+    overall, rgbd_overall = metrics["overall"], metrics.get("rgbd", {}).get("overall", {})
+    for fit, b in (("bend", overall.get("bend")), ("bend_oracle", overall.get("bend_oracle")),
+                   ("RGB-D bend", rgbd_overall.get("bend"))):
+        if b is not None:
             log.info("%s fit of %d deformed crops: median per-vertex %s mm (rigid %s mm), te %s mm, re %s deg, "
                      "bend error %s deg", fit, b["vertex_mm"]["n"], _fmt(b["vertex_mm"]["median"]),
                      _fmt(b["rigid_vertex_mm"]["median"]), _fmt(b["te_mm"]["median"]), _fmt(b["re_deg"]["median"]),

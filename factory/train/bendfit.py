@@ -8,7 +8,11 @@ canonical point p is seen at ``project(K, T_m2c bend(p))``. Robust non-linear le
 (``scipy.optimize.least_squares``, soft-L1 or Huber on the pixel residuals) from the rigid
 PnP pose and a straight chain, with a weak Gaussian prior on each deflection (``prior_deg``)
 that keeps unobserved bones straight. With a depth image the observed 3D points join the
-residuals (``camera_pts``): pixels alone leave the distance to the camera loose. Metres and
+residuals (``camera_pts``): pixels alone leave the distance to the camera loose.
+``fit_bend_to_depth`` goes further, as the rigid RGB-D pose does (``rgbd.trimmed_icp``): the
+observed points are matched to the model's *bent* surface each round, so the depth, not the
+network's coordinates, decides the shape where the two disagree; the coordinates stay in as an
+anchor for what the surface leaves free (which end is which, the spin of a can). Metres and
 radians inside; T_m2c maps the variant's model frame (the canonical frame, bent) into the camera.
 """
 from dataclasses import dataclass
@@ -18,10 +22,12 @@ from typing import Optional
 import cv2
 import numpy as np
 from scipy.optimize import least_squares
+from scipy.spatial import cKDTree
 
 from factory.config import require, require_choice
-from factory.deform import AXES, BoneChain, ChainFrame, bend_vertices, chain_frame
+from factory.deform import AXES, BoneChain, ChainFrame, bend_vertices, chain_frame, rotate
 from factory.train.metrics import rotation_error_deg, translation_error_mm
+from factory.train.rgbd import SIGMA_FLOOR, RGBDConfig
 
 
 @dataclass
@@ -32,7 +38,10 @@ class BendFitConfig:
     loss, f_scale_px : the robust loss on pixel residuals and its inlier scale.
     prior_deg : standard deviation of the prior on each deflection.  max_points : a seeded
     subsample of the correspondences is fitted.  max_nfev : function evaluations.
-    max_crops : at most this many deformed test crops are fitted (in order; 0 = all)."""
+    max_crops : at most this many deformed test crops are fitted (in order; 0 = all).
+    surface_rounds : with depth and the model's surface, rounds of matching the observed points
+    to the bent surface (``fit_bend_to_depth``; 0: the depth only joins the correspondences'
+    residuals, ``fit_bend(camera_pts=...)``); each round's solve has ``max_nfev``."""
 
     enabled: bool = True
     n_bones: int = 6
@@ -44,6 +53,7 @@ class BendFitConfig:
     max_points: int = 200
     max_nfev: int = 60
     max_crops: int = 100
+    surface_rounds: int = 8
 
     def __post_init__(self):
         require(1 <= self.n_bones <= 64, "n_bones", f"{self.n_bones} is outside 1..64")
@@ -55,6 +65,7 @@ class BendFitConfig:
         require(self.max_points >= 8, "max_points", f"{self.max_points} must be >= 8")
         require(self.max_nfev >= 1, "max_nfev", f"{self.max_nfev} must be >= 1")
         require(self.max_crops >= 0, "max_crops", f"{self.max_crops} must be >= 0")
+        require(self.surface_rounds >= 0, "surface_rounds", f"{self.surface_rounds} must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -136,11 +147,104 @@ def fit_bend(model_pts: np.ndarray, image_pts: np.ndarray, K: np.ndarray, frame:
     x0 = np.concatenate([cv2.Rodrigues(T0[:3, :3])[0].ravel(), T0[:3, 3], np.zeros(2 * n)])
     result = least_squares(residuals, x0, loss=config.loss, f_scale=config.f_scale_px, max_nfev=config.max_nfev,
                            x_scale="jac", method="trf")
-    r = np.linalg.norm(result.fun[:2 * len(P)].reshape(-1, 2), axis=1)
-    inl = r[r < 3 * config.f_scale_px]
     return BendFit(T_m2c=_pose(result.x), deflections=result.x[6:].reshape(n, 2),
-                   rms_px=float(np.sqrt(np.mean(inl ** 2))) if len(inl) else float("nan"), n_points=len(P),
-                   success=bool(result.success))
+                   rms_px=_rms_px(P, x_img, K, frame, result.x, config), n_points=len(P), success=bool(result.success))
+
+
+def _rms_px(model_pts: np.ndarray, image_pts: np.ndarray, K: np.ndarray, frame: ChainFrame, x: np.ndarray,
+            config: BendFitConfig) -> float:
+    """``BendFit.rms_px``: RMS reprojection error of the correspondences within 3 f_scale_px under
+    the fit x (rotation vector, translation, deflections)."""
+    bent = bent_points(model_pts, x[6:].reshape(-1, 2), frame, config.smoothing)
+    proj, _ = cv2.projectPoints(bent, x[:3], x[3:6], K, None)
+    r = np.linalg.norm(proj[:, 0] - image_pts, axis=1)
+    inl = r[r < 3 * config.f_scale_px]
+    return float(np.sqrt(np.mean(inl ** 2))) if len(inl) else float("nan")
+
+
+# fit_bend_to_depth's residuals are in units of their own robust sigma; the loss treats this many as inlying.
+SURFACE_F_SCALE = 2.0
+
+
+def fit_bend_to_depth(model_pts: np.ndarray, image_pts: np.ndarray, camera_pts: np.ndarray, K: np.ndarray,
+                      frame: ChainFrame, T_init: np.ndarray, surface: np.ndarray, normals: np.ndarray,
+                      config: BendFitConfig = BendFitConfig(), icp: RGBDConfig = RGBDConfig(), *,
+                      rng: np.random.Generator) -> BendFit:
+    """Pose and bend from a depth image: the observed points ``camera_pts`` (N, 3) metres at the
+    pixels ``image_pts`` (N, 2) of the correspondences ``model_pts`` (N, 3) (z <= 0: no depth)
+    are fitted to the model's ``surface`` (M, 3) with ``normals`` (M, 3), bent and posed, from
+    ``fit_bend(camera_pts=...)``'s fit from ``T_init``. Each of ``config.surface_rounds`` rounds bends and poses the
+    surface, matches every observed point to its nearest sample, keeps those within
+    ``icp.icp_trim`` robust sigmas (at least ``icp.icp_floor_mm``), and solves by robust least
+    squares the point-to-plane distances of the kept points (the sample's normal turned with the
+    bend), the correspondences' 3D residuals (the bent, posed model point against the point
+    observed at its pixel; those within 3 robust sigmas, counted as ``icp.anchor_points``
+    observations, as in ``rgbd.trimmed_icp``) and the deflections' prior, each in units of its
+    own robust scale (the loss's inlier scale: SURFACE_F_SCALE of them). The fit is kept only where
+    the observed points end closer to the surface (median point-to-plane distance) than at the
+    start: else the start is returned."""
+    X = np.asarray(model_pts, np.float64).reshape(-1, 3)
+    x_img = np.asarray(image_pts, np.float64).reshape(-1, 2)
+    seen = np.asarray(camera_pts, np.float64).reshape(-1, 3)
+    has_depth = seen[:, 2] > 0
+    X, x_img, seen = X[has_depth], x_img[has_depth], seen[has_depth]
+    if len(X) > config.max_points:
+        keep = np.sort(rng.choice(len(X), config.max_points, replace=False))
+        X, x_img, seen = X[keep], x_img[keep], seen[keep]
+    K = np.asarray(K, np.float64)
+    S, N = np.asarray(surface, np.float64), np.asarray(normals, np.float64)
+    n, prior = config.n_bones, np.radians(config.prior_deg)
+
+    def split(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, BoneChain]:
+        return cv2.Rodrigues(x[:3])[0], x[3:6], chain_of(x[6:].reshape(n, 2))
+
+    def matched(x: np.ndarray):
+        R, t, chain = split(x)
+        bent, turn = bend_vertices(S, chain, frame, smoothing=config.smoothing)
+        points, turned = bent @ R.T + t, rotate(N, turn) @ R.T
+        distance, nearest = cKDTree(points).query(seen)
+        plane = np.abs(((seen - points[nearest]) * turned[nearest]).sum(axis=1))
+        return distance, nearest, float(np.median(plane))
+
+    def anchor_residuals(x: np.ndarray) -> np.ndarray:
+        R, t, chain = split(x)
+        return np.linalg.norm(bend_vertices(X, chain, frame, smoothing=config.smoothing)[0] @ R.T + t - seen, axis=1)
+
+    start = fit_bend(X, x_img, K, frame, T_init, config, rng=rng, camera_pts=seen)
+    x0 = np.concatenate([cv2.Rodrigues(start.T_m2c[:3, :3])[0].ravel(), start.T_m2c[:3, 3], start.deflections.ravel()])
+    x, start_misfit, success = x0, matched(x0)[2], True
+    for _ in range(config.surface_rounds):
+        distance, nearest, _ = matched(x)
+        limit = max(icp.icp_trim * 1.4826 * float(np.median(distance)), icp.icp_floor_mm * 1e-3)
+        kept = distance < limit
+        if kept.sum() < 6:
+            break
+        sigma = max(1.4826 * float(np.median(distance[kept])), SIGMA_FLOOR)
+        r_X = anchor_residuals(x)
+        sigma_X = max(1.4826 * float(np.median(r_X)), SIGMA_FLOOR)
+        inliers = r_X < 3 * sigma_X
+        anchor_weight = np.sqrt(icp.anchor_points / max(1, int(inliers.sum()))) / sigma_X
+        P_s, P_X, X_in = seen[kept], seen[inliers], X[inliers]
+        rows = nearest[kept]
+
+        def residuals(x: np.ndarray) -> np.ndarray:
+            R, t, chain = split(x)
+            bent, turn = bend_vertices(np.vstack([S[rows], X_in]), chain, frame, smoothing=config.smoothing)
+            posed = bent @ R.T + t
+            m = rotate(N[rows], turn[:len(rows)]) @ R.T
+            plane = ((posed[:len(rows)] - P_s) * m).sum(axis=1) / sigma
+            return np.concatenate([plane, ((posed[len(rows):] - P_X) * anchor_weight).ravel(), x[6:] / prior])
+
+        result = least_squares(residuals, x, loss=config.loss, f_scale=SURFACE_F_SCALE, max_nfev=config.max_nfev,
+                               x_scale="jac", method="trf")
+        moved = np.abs(result.x - x).max()
+        x, success = result.x, bool(result.success)
+        if not np.all(np.isfinite(x)) or moved < 1e-6:
+            break
+    if not (np.all(np.isfinite(x)) and x[5] > 0 and matched(x)[2] <= start_misfit):
+        x = x0
+    return BendFit(T_m2c=_pose(x), deflections=x[6:].reshape(n, 2), rms_px=_rms_px(X, x_img, K, frame, x, config),
+                   n_points=len(X), success=success)
 
 
 def vertex_errors_mm(T_est: np.ndarray, est_vertices: np.ndarray, T_gt: np.ndarray, true_vertices: np.ndarray
@@ -165,13 +269,21 @@ class VariantShape:
 
 def bend_record(model_pts: np.ndarray, image_pts: np.ndarray, K: np.ndarray, frame: ChainFrame, T_init: np.ndarray,
                 T_gt: np.ndarray, shape: VariantShape, config: BendFitConfig, *, rng: np.random.Generator,
-                camera_pts: Optional[np.ndarray] = None) -> dict:
+                camera_pts: Optional[np.ndarray] = None,
+                surface: Optional[tuple[np.ndarray, Optional[np.ndarray]]] = None,
+                icp: RGBDConfig = RGBDConfig()) -> dict:
     """Fit one deformed instance and score it: te_mm, re_deg of the fitted pose; vertex_mm, the
     median per-vertex error (camera frame) of the fitted bent model against the true variant,
     and rigid_vertex_mm, the same for the canonical model at ``T_init``; total_err_deg, the
     largest per-axis error of the fitted chain's summed bend (None without ``total_deg``).
-    ``camera_pts``: depth for the fit (``fit_bend``)."""
-    fit = fit_bend(model_pts, image_pts, K, frame, T_init, config, rng=rng, camera_pts=camera_pts)
+    ``camera_pts``: depth for the fit; with ``surface`` = (the model's surface points, their
+    normals) as well, and ``config.surface_rounds``, the fit to the bent surface
+    (``fit_bend_to_depth``, trimmed and anchored as ``icp`` says), else ``fit_bend``."""
+    if camera_pts is not None and surface is not None and surface[1] is not None and config.surface_rounds:
+        fit = fit_bend_to_depth(model_pts, image_pts, camera_pts, K, frame, T_init, surface[0], surface[1], config,
+                                icp, rng=rng)
+    else:
+        fit = fit_bend(model_pts, image_pts, K, frame, T_init, config, rng=rng, camera_pts=camera_pts)
     fitted = bent_points(shape.canonical, fit.deflections, frame, config.smoothing)
     total = np.degrees(fit.deflections.sum(axis=0))
     return {"te_mm": translation_error_mm(fit.T_m2c, T_gt), "re_deg": rotation_error_deg(fit.T_m2c, T_gt),

@@ -201,8 +201,9 @@ def evaluate_poses(model: torch.nn.Module, loader, objects: Mapping[int, ObjectE
     With ``rgbd`` and crops that carry depth (any pixel of it), records add ``rgbd``: the errors (``pose_record``),
     T_est, n_inliers and reason of ``rgbd.pose_from_depth`` on the same correspondences, the
     crop's depth passed through the configured sensor model (seeded by (seed, item)); a crop
-    with a ``bend`` fit also gets ``rgbd["bend"]``, the fit from the RGB-D pose with the depth's
-    3D residuals (``bendfit.fit_bend(camera_pts=...)``).
+    with a ``bend`` fit also gets ``rgbd["bend"]``, the fit from the RGB-D pose to the depth: the
+    bent surface against the observed points (``bendfit.fit_bend_to_depth``; with
+    ``bend.surface_rounds`` = 0, or a model without faces, the depth's 3D residuals only).
     """
     n_bent = 0
     shape_syms = {obj_id: shape_symmetries(entry) for obj_id, entry in objects.items()}
@@ -271,7 +272,9 @@ def evaluate_poses(model: torch.nn.Module, loader, objects: Mapping[int, ObjectE
                 if "bend" in rec and fit.ok:
                     rec["rgbd"]["bend"] = bend_record(pts, img, K, frame, fit.T_m2c, T_gt, shape, bend,
                                                       camera_pts=backproject(img, z, K),
-                                                      rng=derive_rng(seed, "bend-fit", item))
+                                                      rng=derive_rng(seed, "bend-fit", item),
+                                                      surface=(entry.surface_points, entry.normals_of_surface_points),
+                                                      icp=rgbd)
             if flips is not None:
                 rec.update(flip=int(flips[k]), flip_ok=bool(flips[k] == matched[k]))
             rec.update(obj_id=obj_id, variant_id=int(batch["variant_id"][k]), item=item, reason=est.reason,

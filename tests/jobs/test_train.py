@@ -198,6 +198,9 @@ def test_deformed_test_crops_get_a_bend_fit_scored_against_the_true_variant(tmp_
     oracle = metrics["overall"]["bend_oracle"]
     assert oracle["vertex_mm"]["n"] == len(bent) and 0 < oracle["vertex_mm"]["median"] < 100
     assert oracle["total_err_deg"]["n"] == 0  # this test run records no chain: no bend error to report
+    from_depth = [r for r in bent if "bend" in r and r["rgbd"]["T_est"] is not None]
+    assert all("bend" in r["rgbd"] for r in from_depth)  # the fit to the bent surface, from the RGB-D pose
+    assert metrics["rgbd"]["overall"].get("bend", {"vertex_mm": {"n": 0}})["vertex_mm"]["n"] == len(from_depth)
 
 
 def test_bend_fits_only_deformed_variants():

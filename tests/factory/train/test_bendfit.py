@@ -1,11 +1,13 @@
 import cv2
 import numpy as np
 import pytest
+import trimesh
 from scipy.spatial.transform import Rotation
 
 from factory.config import ConfigError
 from factory.deform import BendConfig, draw_chain
-from factory.train.bendfit import BendFitConfig, bent_points, fit_bend, object_chain_frame, vertex_errors_mm
+from factory.train.bendfit import (BendFitConfig, bent_points, fit_bend, fit_bend_to_depth, object_chain_frame,
+                                   vertex_errors_mm)
 from factory.train.dataset import ObjectEntry
 from factory.train.synthetic import household_models
 
@@ -73,6 +75,47 @@ def test_depth_holds_the_fit_where_noisy_coordinates_let_pixels_drift(obj_id, se
     assert errors["depth"] < 4.0 and errors["pixels"] > 10.0
 
 
-def test_config_errors_name_the_key():
-    with pytest.raises(ConfigError, match="loss"):
-        BendFitConfig(loss="l2")
+def seen_side(model, true, T):
+    """The vertices facing the camera: their index mask and camera-frame points (what depth sees)."""
+    camera = true @ T[:3, :3].T + T[:3, 3]
+    normals = trimesh.Trimesh(true, model.faces, process=False).vertex_normals @ T[:3, :3].T
+    return (normals * camera).sum(axis=1) < 0, camera
+
+
+@pytest.mark.parametrize("obj_id,seed", [(4, 0), (6, 1), (5, 4)])
+def test_the_bent_surface_corrects_coordinates_shrunk_towards_the_centre(obj_id, seed):
+    """A network's coordinates regress towards the mean: shrunk by 15 %, they bend the fitted
+    chain wrongly even with depth in their residuals; matching the observed side to the bent
+    surface recovers the variant within a few millimetres per vertex."""
+    model, frame, chain, true, T, image, T_rigid = bent_view(obj_id, seed)
+    front, camera = seen_side(model, true, T)
+    centre = model.vertices.mean(axis=0)
+    shrunk = (centre + 0.85 * (model.vertices - centre))[front]
+    entry = ObjectEntry.from_model(model)
+    config = BendFitConfig(n_bones=6)
+
+    def error(fit):
+        return np.median(vertex_errors_mm(fit.T_m2c, bent_points(model.vertices, fit.deflections, frame, 1.0), T, true))
+
+    residuals_only = fit_bend(shrunk, image[front], K, frame, T_rigid, config, rng=np.random.default_rng(0),
+                              camera_pts=camera[front])
+    surface = fit_bend_to_depth(shrunk, image[front], camera[front], K, frame, T_rigid, entry.surface_points,
+                                entry.normals_of_surface_points, config, rng=np.random.default_rng(0))
+    assert error(surface) < 3.0 and error(residuals_only) > 5.0
+
+
+def test_the_surface_fit_keeps_exact_coordinates_exact():
+    model, frame, chain, true, T, image, T_rigid = bent_view(4, 0)
+    front, camera = seen_side(model, true, T)
+    entry = ObjectEntry.from_model(model)
+    fit = fit_bend_to_depth(model.vertices[front], image[front], camera[front], K, frame, T_rigid,
+                            entry.surface_points, entry.normals_of_surface_points, rng=np.random.default_rng(0))
+    assert np.median(vertex_errors_mm(fit.T_m2c, bent_points(model.vertices, fit.deflections, frame, 1.0),
+                                      T, true)) < 1.0
+    assert fit.rms_px < 0.5
+
+
+@pytest.mark.parametrize("key,value", [("loss", "l2"), ("surface_rounds", -1)])
+def test_config_errors_name_the_key(key, value):
+    with pytest.raises(ConfigError, match=key):
+        BendFitConfig(**{key: value})
