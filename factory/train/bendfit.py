@@ -212,13 +212,14 @@ def fit_bend_to_depth(model_pts: np.ndarray, image_pts: np.ndarray, camera_pts: 
 
     start = fit_bend(X, x_img, K, frame, T_init, config, rng=rng, camera_pts=seen)
     x0 = np.concatenate([cv2.Rodrigues(start.T_m2c[:3, :3])[0].ravel(), start.T_m2c[:3, 3], start.deflections.ravel()])
-    x, start_misfit, success = x0, matched(x0)[2], True
+    x, start_misfit, success, previous = x0, matched(x0)[2], True, None
     for _ in range(config.surface_rounds):
         distance, nearest, _ = matched(x)
         limit = max(icp.icp_trim * 1.4826 * float(np.median(distance)), icp.icp_floor_mm * 1e-3)
         kept = distance < limit
-        if kept.sum() < 6:
-            break
+        if kept.sum() < 6 or (previous is not None and np.array_equal(np.where(kept, nearest, -1), previous)):
+            break  # too few points, or the same matches as the round just solved
+        previous = np.where(kept, nearest, -1)
         sigma = max(1.4826 * float(np.median(distance[kept])), SIGMA_FLOOR)
         r_X = anchor_residuals(x)
         sigma_X = max(1.4826 * float(np.median(r_X)), SIGMA_FLOOR)
