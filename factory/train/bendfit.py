@@ -143,22 +143,23 @@ def fit_bend(model_pts: np.ndarray, image_pts: np.ndarray, K: np.ndarray, frame:
             parts.append(((posed - seen) * px_per_m).ravel())
         return np.concatenate(parts + [x[6:] / prior])
 
-    T0 = np.asarray(T_init, np.float64)
-    x0 = np.concatenate([cv2.Rodrigues(T0[:3, :3])[0].ravel(), T0[:3, 3], np.zeros(2 * n)])
+    x0 = _params(T_init, np.zeros((n, 2)))
     result = least_squares(residuals, x0, loss=config.loss, f_scale=config.f_scale_px, max_nfev=config.max_nfev,
                            x_scale="jac", method="trf")
+    pixel_residuals = np.linalg.norm(result.fun[:2 * len(P)].reshape(-1, 2), axis=1)
     return BendFit(T_m2c=_pose(result.x), deflections=result.x[6:].reshape(n, 2),
-                   rms_px=_rms_px(P, x_img, K, frame, result.x, config), n_points=len(P), success=bool(result.success))
+                   rms_px=_inlier_rms(pixel_residuals, config), n_points=len(P), success=bool(result.success))
 
 
-def _rms_px(model_pts: np.ndarray, image_pts: np.ndarray, K: np.ndarray, frame: ChainFrame, x: np.ndarray,
-            config: BendFitConfig) -> float:
-    """``BendFit.rms_px``: RMS reprojection error of the correspondences within 3 f_scale_px under
-    the fit x (rotation vector, translation, deflections)."""
-    bent = bent_points(model_pts, x[6:].reshape(-1, 2), frame, config.smoothing)
-    proj, _ = cv2.projectPoints(bent, x[:3], x[3:6], K, None)
-    r = np.linalg.norm(proj[:, 0] - image_pts, axis=1)
-    inl = r[r < 3 * config.f_scale_px]
+def _params(T: np.ndarray, deflections: np.ndarray) -> np.ndarray:
+    """The unknowns of a bend fit: rotation vector and translation of T (4, 4), deflections (n_S, 2)."""
+    T = np.asarray(T, np.float64)
+    return np.concatenate([cv2.Rodrigues(T[:3, :3])[0].ravel(), T[:3, 3], np.asarray(deflections).ravel()])
+
+
+def _inlier_rms(pixel_residuals: np.ndarray, config: BendFitConfig) -> float:
+    """``BendFit.rms_px``: RMS of the reprojection errors (N,) within 3 f_scale_px."""
+    inl = pixel_residuals[pixel_residuals < 3 * config.f_scale_px]
     return float(np.sqrt(np.mean(inl ** 2))) if len(inl) else float("nan")
 
 
@@ -211,15 +212,18 @@ def fit_bend_to_depth(model_pts: np.ndarray, image_pts: np.ndarray, camera_pts: 
         return np.linalg.norm(bend_vertices(X, chain, frame, smoothing=config.smoothing)[0] @ R.T + t - seen, axis=1)
 
     start = fit_bend(X, x_img, K, frame, T_init, config, rng=rng, camera_pts=seen)
-    x0 = np.concatenate([cv2.Rodrigues(start.T_m2c[:3, :3])[0].ravel(), start.T_m2c[:3, 3], start.deflections.ravel()])
-    x, start_misfit, success, previous = x0, matched(x0)[2], True, None
+    x0 = _params(start.T_m2c, start.deflections)
+    x, success, previous = x0, True, None
+    match = matched(x0)
+    start_misfit = match[2]
     for _ in range(config.surface_rounds):
-        distance, nearest, _ = matched(x)
+        distance, nearest, _ = match
         limit = max(icp.icp_trim * 1.4826 * float(np.median(distance)), icp.icp_floor_mm * 1e-3)
         kept = distance < limit
-        if kept.sum() < 6 or (previous is not None and np.array_equal(np.where(kept, nearest, -1), previous)):
+        matches = np.where(kept, nearest, -1)
+        if kept.sum() < 6 or (previous is not None and np.array_equal(matches, previous)):
             break  # too few points, or the same matches as the round just solved
-        previous = np.where(kept, nearest, -1)
+        previous = matches
         sigma = max(1.4826 * float(np.median(distance[kept])), SIGMA_FLOOR)
         r_X = anchor_residuals(x)
         sigma_X = max(1.4826 * float(np.median(r_X)), SIGMA_FLOOR)
@@ -240,12 +244,18 @@ def fit_bend_to_depth(model_pts: np.ndarray, image_pts: np.ndarray, camera_pts: 
                                x_scale="jac", method="trf")
         moved = np.abs(result.x - x).max()
         x, success = result.x, bool(result.success)
-        if not np.all(np.isfinite(x)) or moved < 1e-6:
+        if not np.all(np.isfinite(x)):
             break
-    if not (np.all(np.isfinite(x)) and x[5] > 0 and matched(x)[2] <= start_misfit):
+        match = matched(x)
+        if moved < 1e-6:
+            break
+    if not (np.all(np.isfinite(x)) and x[5] > 0 and match[2] <= start_misfit):
         x = x0
-    return BendFit(T_m2c=_pose(x), deflections=x[6:].reshape(n, 2), rms_px=_rms_px(X, x_img, K, frame, x, config),
-                   n_points=len(X), success=success)
+    bent = bent_points(X, x[6:].reshape(n, 2), frame, config.smoothing)
+    proj, _ = cv2.projectPoints(bent, x[:3], x[3:6], K, None)
+    return BendFit(T_m2c=_pose(x), deflections=x[6:].reshape(n, 2),
+                   rms_px=_inlier_rms(np.linalg.norm(proj[:, 0] - x_img, axis=1), config), n_points=len(X),
+                   success=success)
 
 
 def vertex_errors_mm(T_est: np.ndarray, est_vertices: np.ndarray, T_gt: np.ndarray, true_vertices: np.ndarray

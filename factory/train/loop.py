@@ -246,10 +246,13 @@ def evaluate_poses(model: torch.nn.Module, loader, objects: Mapping[int, ObjectE
                 T_est[:3, 3] = translation_from_site(site[k], K, A, xyz.shape[1], entry.diameter)
             rec = pose_record(T_est, T_gt, entry, shape=shape_syms[obj_id])
             rec.update(pnp_only)
-            pts, img, _ = correspondences(xyz[k], mask[k], A, entry.bbox_min, entry.bbox_size, error=err[k],
-                                          config=pnp)
             shape = shapes(obj_id, int(batch["variant_id"][k])) if shapes is not None and bend.enabled else None
-            if shape is not None and (bend.max_crops == 0 or n_bent < bend.max_crops):
+            fit_bent = shape is not None and (bend.max_crops == 0 or n_bent < bend.max_crops)
+            has_depth = use_depth and "depth" in batch and bool((batch["depth"][k] > 0).any())
+            if fit_bent or has_depth:
+                pts, img, _ = correspondences(xyz[k], mask[k], A, entry.bbox_min, entry.bbox_size, error=err[k],
+                                              config=pnp)
+            if fit_bent:
                 n_bent += 1
                 frame = object_chain_frame(entry.bbox_min, entry.bbox_size, bend.axis)
                 oracle = pose_from_prediction(gt_xyz, gt_mask, A, K, entry.bbox_min, entry.bbox_size, config=pnp,
@@ -260,7 +263,7 @@ def evaluate_poses(model: torch.nn.Module, loader, objects: Mapping[int, ObjectE
                     if start is not None and len(fit_pts) >= pnp.min_points:
                         rec[key] = bend_record(fit_pts, fit_img, K, frame, start, T_gt, shape, bend,
                                                rng=derive_rng(seed, "bend-fit", item))
-            if use_depth and "depth" in batch and bool((batch["depth"][k] > 0).any()):
+            if has_depth:
                 z = depth_at(img, A, observed_depth(batch["depth"][k].numpy(), rgbd,
                                                     rng=derive_rng(seed, "depth-noise", item)))
                 fit = pose_from_depth(pts, img, z, K, entry.surface_points, entry.diameter, rgbd,
